@@ -63,6 +63,17 @@ class RunSpec:
     episodes: int
     eval_every: int
     eval_episodes: int
+    #: Hyperparameters that replace the zoo entry's, e.g. ``(("learning_rate", 0.05),)`` (sweeps).
+    overrides: tuple[tuple[str, Any], ...] = ()
+    #: ``torch.set_float32_matmul_precision`` of the run ("medium": bf16 matmuls on AMX CPUs).
+    matmul_precision: str = "highest"
+
+    @property
+    def name(self) -> str:
+        """The run's algorithm label in the results: its zoo name, and its overrides if any."""
+        if not self.overrides:
+            return self.algo
+        return self.algo + "[" + ",".join(f"{key}={value}" for key, value in self.overrides) + "]"
 
 
 def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
@@ -92,6 +103,7 @@ def build_model(spec: RunSpec):
     latent = spec.algo in LATENT_ACTION_ALGOS
     params = zoo_hyperparams(spec.algo, latent_env_id(*parse_env_id(spec.task)) if latent else spec.task)
     params.pop("n_timesteps", None)
+    params.update(dict(spec.overrides))
     noise_type, noise_std = params.pop("noise_type", None), params.pop("noise_std", 0.0)
     if noise_type == "normal":
         n_actions = (env if latent else env.task_env).action_space.shape[0]
@@ -157,6 +169,7 @@ def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
     import torch
 
     torch.set_num_threads(1)
+    torch.set_float32_matmul_precision(spec.matmul_precision)
     start = time.time()
     model, env = build_model(spec)
     rows: list[dict[str, Any]] = []
@@ -169,7 +182,7 @@ def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
         improvement = 100.0 * (returns.mean() - zero_shot) / abs(zero_shot) if abs(zero_shot) >= 1.0 else math.nan
         rows.append(
             {
-                "bfm": spec.bfm, "task": spec.task, "algo": spec.algo, "seed": spec.seed, "episodes": episodes,
+                "bfm": spec.bfm, "task": spec.task, "algo": spec.name, "seed": spec.seed, "episodes": episodes,
                 "env_steps": int(model.num_timesteps), "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                 "zero_shot": float(zero_shot), "improvement_pct": improvement, "cos_sim_zr": cos,
                 "wall_s": round(time.time() - start, 1),
@@ -184,11 +197,11 @@ def finished_runs(csv_path: Path, specs: list[RunSpec]) -> set[RunSpec]:
         return set()
     with csv_path.open() as f:
         done = {(r["bfm"], r["task"], r["algo"], int(r["seed"]), int(r["episodes"])) for r in csv.DictReader(f)}
-    return {s for s in specs if (s.bfm, s.task, s.algo, s.seed, s.episodes - s.episodes % s.eval_every) in done}
+    return {s for s in specs if (s.bfm, s.task, s.name, s.seed, s.episodes - s.episodes % s.eval_every) in done}
 
 
 def latent_key(spec: RunSpec) -> str:
-    return f"{spec.algo}|{spec.task}|{spec.seed}"
+    return f"{spec.name}|{spec.task}|{spec.seed}"
 
 
 def save_result(csv_path: Path, spec: RunSpec, result: tuple[list[dict[str, Any]], np.ndarray | None]) -> None:
@@ -407,16 +420,34 @@ def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     bfm = str(pretrained_path(args.bfm)) if not Path(args.bfm).is_dir() else args.bfm
     domain = args.domain
     tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else TASKS[domain])]
-    seeds = range(args.seeds if args.seeds is not None else preset["seeds"])
+    seeds = range(args.seed_offset, args.seed_offset + (args.seeds if args.seeds is not None else preset["seeds"]))
     return [
         RunSpec(
             bfm=bfm, task=task, algo=algo, seed=seed,
             episodes=args.episodes or preset["episodes"],
             eval_every=args.eval_every or preset["eval_every"],
             eval_episodes=args.eval_episodes or preset["eval_episodes"],
+            overrides=overrides,
+            matmul_precision=args.matmul_precision,
         )
-        for algo in args.algos.split(",") for task in tasks for seed in seeds
+        for algo in args.algos.split(",") for overrides in parse_sweep(args.overrides) for task in tasks for seed in seeds
     ]
+
+
+def parse_sweep(items: list[str]) -> list[tuple[tuple[str, Any], ...]]:
+    """``--set`` items ``KEY=V1[,V2...]`` (values parsed as YAML) -> the grid of their
+    combinations, one tuple of ``(key, value)`` overrides per point (``[()]`` without items)."""
+    import itertools
+
+    import yaml
+
+    axes = []
+    for item in items:
+        key, sep, values = item.partition("=")
+        if not sep or not key or not values:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE or KEY=V1,V2,...")
+        axes.append([(key, yaml.safe_load(value)) for value in values.split(",")])
+    return [tuple(point) for point in itertools.product(*axes)]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -427,6 +458,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--domain", default="pointmass_maze")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all of the domain)")
     parser.add_argument("--seeds", type=int, default=None)
+    parser.add_argument("--seed-offset", type=int, default=0, help="first seed (e.g. keep sweep seeds apart from evaluation seeds)")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=V1[,V2...]",
+        help="override a zoo hyperparameter; several values sweep it (the grid of all --set axes)",
+    )
+    parser.add_argument(
+        "--matmul-precision", choices=("highest", "high", "medium"), default="highest",
+        help="torch.set_float32_matmul_precision in each run ('medium': bf16 matmuls on CPUs with AMX)",
+    )
     parser.add_argument("--episodes", type=int, default=None)
     parser.add_argument("--eval-every", type=int, default=None)
     parser.add_argument("--eval-episodes", type=int, default=None)

@@ -48,3 +48,30 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
     assert "4 of 4 runs already in" in result.stdout
     with (out / "runs.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 8
+
+
+def load_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("adaptation_benchmark", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_set_sweeps_the_grid_of_its_axes():
+    adaptation = load_script()
+    points = adaptation.parse_sweep(["learning_rate=0.05,0.1", "lookahead_horizon=50,250"])
+    assert points == [
+        (("learning_rate", 0.05), ("lookahead_horizon", 50)),
+        (("learning_rate", 0.05), ("lookahead_horizon", 250)),
+        (("learning_rate", 0.1), ("lookahead_horizon", 50)),
+        (("learning_rate", 0.1), ("lookahead_horizon", 250)),
+    ]
+    assert adaptation.parse_sweep([]) == [()]
+    spec = adaptation.RunSpec("m", "t", "lola", 0, 2, 1, 2, overrides=points[1])
+    assert spec.name == "lola[learning_rate=0.05,lookahead_horizon=250]"
+    assert adaptation.RunSpec("m", "t", "lola", 0, 2, 1, 2).name == "lola"
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        adaptation.parse_sweep(["learning_rate"])

@@ -153,7 +153,9 @@ def test_nonfinite_step_is_skipped(bfm):
     model.learn(50)
     z, critic = model.z, [p.clone() for p in model.critic.parameters()]
     size = model.replay_buffer.size()
-    model.replay_buffer.observations[:size] = np.nan  # every loss and gradient becomes NaN
+    # Every loss and gradient becomes NaN (the actor step runs on the next states).
+    model.replay_buffer.observations[:size] = np.nan
+    model.replay_buffer.next_observations[:size] = np.nan
     model.train(gradient_steps=4, batch_size=16)
     np.testing.assert_array_equal(model.z, z)
     assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))

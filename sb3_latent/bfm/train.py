@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the losses (faster after ~1 min of compiling)")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="bf16: mixed-precision losses (autocast)")
+    parser.add_argument(
+        "--matmul-precision",
+        choices=("highest", "high", "medium"),
+        default="highest",
+        help="torch.set_float32_matmul_precision: 'medium' lets fp32 matmuls run in bf16 on CPUs with AMX (faster, less precise)",
+    )
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--checkpoint-every", type=int, default=5000)
     parser.add_argument("--eval-every", type=int, default=5000)
@@ -99,6 +105,7 @@ def run(args: argparse.Namespace) -> Path:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.set_float32_matmul_precision(args.matmul_precision)
     torch.manual_seed(args.seed)
     out = Path(args.out)
     checkpoint_dir = out / "checkpoint"

@@ -257,10 +257,12 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     - critic: TD on Q(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a) (eq. (3), the psi term
       frozen) towards y = r + gamma (psi(s', pi_z(s'), z_r)^T w_r + min_k Q'_res_k(s', pi_z(s') + eps)),
-      eps TD3's clipped target noise; psi is evaluated once per update for s and s' together;
+      eps TD3's clipped target noise; psi(s, a, z_r)^T w_r comes cached from the replay buffer;
     - every ``policy_delay`` updates, the actor step: gradient ascent on z only (eq. (4)) of
       E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))], all BFM weights frozen, then z is
-      projected back onto the sqrt(d) sphere; Polyak update of the residual targets.
+      projected back onto the sqrt(d) sphere; Polyak update of the residual targets. The
+      expectation runs over the batch's next states s': pi_z(s') and psi(s', pi_z(s'), z_r)
+      are then computed once, for the target and the actor step together.
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``adapt="actor"``
@@ -421,23 +423,24 @@ class ReLA(BFMAdaptationMixin, TD3):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
-            n = data.observations.shape[0]
             # psi(s, a, z_r)^T w_r of the stored transitions, cached by BaseValueReplayBuffer.
             base_q = getattr(data, "base_values", None) if self._use_cached_base_values() else None
 
+            actor_step = self._n_updates % self.policy_delay == 0
+            # pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r serve both the TD target (detached) and,
+            # on actor steps, the actor loss over the batch's next states s' (visited states,
+            # like s): one actor and one psi forward per update instead of two each.
+            with th.set_grad_enabled(actor_step):
+                next_actions = self.actor(data.next_observations)
+                next_base = policy.base_q(data.next_observations, next_actions) if residual else None
             with th.no_grad():
-                next_actions = self.actor(data.next_observations)  # pi_z(s'), the current z
+                if residual and base_q is None:
+                    base_q = policy.base_q(data.observations, data.actions)
                 noise = (th.randn_like(next_actions) * self.target_policy_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_q = th.cat(self.critic_target(data.next_observations, (next_actions + noise).clamp(-1, 1)), dim=1)
-                next_q = next_q.min(dim=1, keepdim=True).values
-                if residual and base_q is not None:
-                    next_q = next_q + policy.base_q(data.next_observations, next_actions)
-                elif residual:
-                    # One psi forward for s and s': the base terms of Q(s, a) and of the target.
-                    base = policy.base_q(
-                        th.cat([data.observations, data.next_observations]), th.cat([data.actions, next_actions])
-                    )
-                    base_q, next_q = base[:n], next_q + base[n:]
+                smoothed = (next_actions.detach() + noise).clamp(-1, 1)
+                next_q = th.cat(self.critic_target(data.next_observations, smoothed), dim=1).min(dim=1, keepdim=True).values
+                if next_base is not None:
+                    next_q = next_q + next_base.detach()
                 target_q = data.rewards + (1 - data.dones) * discounts * next_q
 
             current_q = self.critic(data.observations, data.actions)
@@ -448,12 +451,11 @@ class ReLA(BFMAdaptationMixin, TD3):
             if self._optimizer_step("critic", self.critic.optimizer, critic_loss):
                 critic_losses.append(critic_loss.item())
 
-            if self._n_updates % self.policy_delay == 0:
+            if actor_step:
                 self.critic.requires_grad_(False)  # the actor's backward only needs d/da
-                actions = self.actor(data.observations)
-                q = self.critic.q1_forward(data.observations, actions)
-                if residual:
-                    q = q + policy.base_q(data.observations, actions)
+                q = self.critic.q1_forward(data.next_observations, next_actions)
+                if next_base is not None:
+                    q = q + next_base
                 actor_loss = -q.mean()
                 self.critic.requires_grad_(True)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
