@@ -35,6 +35,10 @@ class FBConfig:
     :param tau: target-network Polyak rate (paper: EMA 0.99, i.e. tau 0.01).
     :param ortho_coef: weight of B's orthonormality loss.
     :param goal_prob: share of training latents replaced by B of goal states.
+    :param target_pessimism: how the twin target heads combine in the TD target of F^T B:
+        mean_k M'_k - target_pessimism * |M'_1 - M'_2| / 2, i.e. 1 is their minimum (TD3's
+        clipped double-Q) and 0 their mean. The minimum, taken entry by entry of the n x n
+        measure at every TD step, compounds into an underestimate of the far-away measure.
     :param actor_noise: std of TD3's target-policy smoothing noise (and of ``act(deterministic=False)``).
     :param actor_noise_clip: clip of that noise.
     :param weight_ema: decay of the exponential moving average of the weights kept as the
@@ -54,6 +58,7 @@ class FBConfig:
     tau: float = 0.01
     ortho_coef: float = 1.0
     goal_prob: float = 0.5
+    target_pessimism: float = 1.0
     actor_noise: float = 0.2
     actor_noise_clip: float = 0.3
     weight_ema: float = 0.999
@@ -144,7 +149,8 @@ def fb_loss_terms(
     """The FB temporal-difference loss, split in its two terms (Touati & Ollivier 2021).
 
     With M_k = F_k(s_i, a_i, z_i)^T B(s'_j) for each head k and the (detached) target
-    ``target_m`` = gamma-free min_k F'_k(s'_i, pi(s'_i), z_i)^T B'(s'_j), the loss is
+    ``target_m``, the gamma-free combination of the target heads F'_k(s'_i, pi(s'_i), z_i)^T B'(s'_j)
+    (their minimum, or mean: ``FBConfig.target_pessimism``), the loss is
     0.5 E_{i != j}[(M_k - discount_i target_m)^2] - E_i[M_k,ii - discount_i target_m,ii],
     summed over heads: other transitions' next states s'_j serve as samples of rho, and the
     diagonal pairs each (s, a) with its own s'. Its minimiser is F^T B rho = M^{pi_z}.
@@ -159,6 +165,15 @@ def fb_loss_terms(
     diff = m - discount.reshape(1, -1, 1) * target_m
     diff_diag = torch.diagonal(diff, dim1=1, dim2=2)
     return 0.5 * _off_diagonal_mean_square(diff, diff_diag).sum(), -diff_diag.mean(-1).sum()
+
+
+def combine_target_heads(heads: torch.Tensor, pessimism: float) -> torch.Tensor:
+    """mean_k - pessimism * |head_1 - head_2| / 2 of twin target heads ``[2, ...]``: their
+    minimum for ``pessimism=1``, their mean for 0 (``FBConfig.target_pessimism``)."""
+    combined = heads.mean(0)
+    if pessimism:
+        combined = combined - pessimism * (heads[0] - heads[1]).abs() / 2
+    return combined
 
 
 def orthonormality_loss(backward: torch.Tensor) -> torch.Tensor:
@@ -229,7 +244,8 @@ class FBTrainer(BaseTrainer):
             noise = (target_noise * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
             next_action = (model.actor(batch.next_obs, z) + noise).clamp(-1.0, 1.0)
             target_forward = self.target_forward(batch.next_obs, next_action, z)  # [2, n, d]
-            target_m = torch.matmul(target_forward, self.target_backward(batch.next_obs).T).min(0).values  # [n, n]
+            target_heads = torch.matmul(target_forward, self.target_backward(batch.next_obs).T)  # [2, n, n]
+            target_m = combine_target_heads(target_heads, config.target_pessimism)
         forward = model.forward_net(batch.obs, batch.action, z)  # [2, n, d]
         fb_offdiag, fb_diag = fb_loss_terms(forward, backward, target_m, config.discount * batch.discount)
         ortho_loss = orthonormality_loss(backward)
