@@ -125,6 +125,20 @@ def test_z_changes_only_through_the_actor_step(bfm):
     assert not np.array_equal(model.z, model.z_r)
 
 
+def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, critic_warmup_steps=60, action_noise=noise(), **FAST)
+    critic_before = [p.clone() for p in model.critic.parameters()]
+    target_before = [p.clone() for p in model.critic_target.parameters()]
+    model.learn(60)
+    np.testing.assert_array_equal(model.z, model.z_r)  # z untouched during the critic warm-up
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters()))
+    model.learn(3, reset_num_timesteps=False)
+    assert not np.array_equal(model.z, model.z_r)  # z steps start right after
+    with pytest.raises(ValueError, match="critic_warmup_steps"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, critic_warmup_steps=-1)
+
+
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, warm_start_steps=60, **FAST)
     model.learn(60)

@@ -265,7 +265,8 @@ class ReLA(BFMAdaptationMixin, TD3):
       are then computed once, for the target and the actor step together.
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
-    2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``adapt="actor"``
+    2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``
+    (a remedy for the early drop: see the parameter), ``adapt="actor"``
     (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
@@ -279,6 +280,10 @@ class ReLA(BFMAdaptationMixin, TD3):
     :param buffer_size: replay buffer size.
     :param warm_start_steps: steps collected by the frozen zero-shot policy before any update
         (paper: 0 or 5000). Replaces SB3's ``learning_starts``: no uniform random actions.
+    :param critic_warmup_steps: after the warm start, this many updates train the critic
+        alone while z stays at its initial value, so the residual critic learns the zero-shot
+        policy's own errors before the first z step (a remedy for ReLA's early drop, which the
+        paper leaves open: the first z steps then follow a fitted critic, not a random one).
     :param batch_size: minibatch size.
     :param tau: Polyak rate of the critic targets.
     :param gamma: discount; default the BFM's, the only one consistent with psi^T w_r.
@@ -317,6 +322,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         learning_rate: float | Schedule = 1e-4,
         buffer_size: int = 1_000_000,
         warm_start_steps: int = 0,
+        critic_warmup_steps: int = 0,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -344,6 +350,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
         if gamma is None and isinstance(self.bfm, BaseBFM):
             gamma = float(self.bfm.config.discount)
+        if critic_warmup_steps < 0:
+            raise ValueError(f"critic_warmup_steps={critic_warmup_steps}: expected >= 0")
+        self.critic_warmup_steps = critic_warmup_steps
         self._nonfinite_skips = {"critic": 0, "actor": 0}
         super().__init__(
             policy,
@@ -426,7 +435,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             # psi(s, a, z_r)^T w_r of the stored transitions, cached by BaseValueReplayBuffer.
             base_q = getattr(data, "base_values", None) if self._use_cached_base_values() else None
 
-            actor_step = self._n_updates % self.policy_delay == 0
+            actor_step = self._n_updates % self.policy_delay == 0 and self._n_updates > self.critic_warmup_steps
             # pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r serve both the TD target (detached) and,
             # on actor steps, the actor loss over the batch's next states s' (visited states,
             # like s): one actor and one psi forward per update instead of two each.
@@ -461,6 +470,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
                     actor_losses.append(actor_loss.item())
+            if self._n_updates % self.policy_delay == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
