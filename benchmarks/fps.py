@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> str:
 
     lola = LoLA("BFMPolicy", BFMLatentEnv(args.env, bfm), seed=0)
     lola_rate, n = timed_learn(lola, steps["lola"], WARMUP_STEPS["lola"])
-    row("LoLA (defaults: 10 trajectories x 100 steps per update)", n, lola_rate, f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single")
+    row(f"LoLA (defaults: {lola.n_trajectories} trajectories x {lola.lookahead_horizon} steps per update)", n, lola_rate, f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single")
 
     medium = ", fp32 matmuls in bf16 (`torch.set_float32_matmul_precision('medium')`)"
     for key, name, algo, kwargs in (

@@ -2,16 +2,17 @@
 # `default` is the cpu budget: 20 episodes of interaction (20k env steps, rollouts included).
 # Paper values: k = 5 latents per start state, 10 trajectories per update, lookahead
 # n in {50, 100, 250}, reset probability p in {0, 0.2, 0.5}, learning rate in {0.05, 0.1};
-# the paper's sweep picked per BFM; these defaults are the paper's middle values.
+# the paper's sweep picked per BFM. These values won the same sweep (plus lr 0.15) over the 7
+# pointmass tasks on the shipped FB: benchmarks/lola_sweep.sh, benchmarks/results/lola_sweep/.
 
 default: &default
   policy: BFMPolicy
   n_timesteps: 20000
-  learning_rate: 0.1
+  learning_rate: 0.15
   n_trajectories: 10
   n_latents_per_state: 5
-  lookahead_horizon: 100
-  reset_prob: 0.2
+  lookahead_horizon: 250
+  reset_prob: 0.0
   bootstrap: true
   z_init: zero_shot
 

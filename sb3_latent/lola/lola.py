@@ -162,7 +162,10 @@ class LoLA(BaseAlgorithm):
     :param policy: ``"BFMPolicy"`` (:class:`LatentGaussianPolicy`) or a subclass of it.
     :param env: a :class:`~sb3_latent.latent_env.BFMLatentEnv`, its id, or a VecEnv of such envs
         (only the first is read: LoLA steps its own batch of task envs).
-    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule.
+    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule. The
+        defaults of ``learning_rate``, ``lookahead_horizon`` and ``reset_prob`` won a sweep over
+        the 7 pointmass tasks on the shipped FB (``benchmarks/lola_sweep.sh``,
+        ``benchmarks/results/lola_sweep/``).
     :param n_trajectories: trajectories per update, m * k (paper: 10).
     :param n_latents_per_state: latents k rolled out from each start state (paper: 5).
     :param lookahead_horizon: rollout length n (paper sweep: 50, 100, 250).
@@ -187,11 +190,11 @@ class LoLA(BaseAlgorithm):
         self,
         policy: str | type[LatentGaussianPolicy],
         env: GymEnv | str | None,
-        learning_rate: float | Schedule = 0.1,
+        learning_rate: float | Schedule = 0.15,
         n_trajectories: int = 10,
         n_latents_per_state: int = 5,
-        lookahead_horizon: int = 100,
-        reset_prob: float = 0.2,
+        lookahead_horizon: int = 250,
+        reset_prob: float = 0.0,
         gamma: float | None = None,
         bootstrap: bool = True,
         z_init: str = "zero_shot",
