@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
 # The first results on the shipped pointmass FB (cpu budgets; see benchmarks/results/adaptation_cpu/adaptation.md).
-# All 7 tasks x 3 seeds. LoLA: 20 episodes. ReLA: 5 episodes; TD3(I) and WSRL: 3 episodes (they
-# train at ~90 and ~27 env steps/s here with bf16 matmuls, ~70 and ~15 without).
+# LoLA: 7 tasks x 3 seeds x 20 episodes. ReLA: 7 x 3 x 5 episodes. TD3(I): 7 x 3 x 3 episodes.
+# ReLA with a critic warm-up (the early-drop remedy): 3 tasks x 3 seeds x 5 episodes.
+# WSRL: 7 tasks x 1 seed x 3 episodes. ReLA and the TD3s train at ~80 and ~25 env steps/s
+# here (bf16 matmuls), which sets their budgets. About 60 min in all on 2 cores.
 set -euo pipefail
 out=benchmarks/results/adaptation_cpu
+mp="--matmul-precision medium"
 python benchmarks/adaptation.py --preset cpu --algos lola --ray --out $out
-python benchmarks/adaptation.py --preset cpu --algos rela --episodes 5 --eval-every 1 --matmul-precision medium --ray --out $out
-python benchmarks/adaptation.py --preset cpu --algos td3_init,td3_warm_start --episodes 3 --eval-every 1 \
-    --matmul-precision medium --ray --out $out
+python benchmarks/adaptation.py --preset cpu --algos rela --episodes 5 --eval-every 1 $mp --ray --out $out
+python benchmarks/adaptation.py --preset cpu --algos td3_init --episodes 3 --eval-every 1 $mp --ray --out $out
+python benchmarks/adaptation.py --preset cpu --algos rela --set critic_warmup_steps=1000 \
+    --tasks reach_top_left,reach_top_right,loop --episodes 5 --eval-every 1 $mp --ray --out $out
+python benchmarks/adaptation.py --preset cpu --algos td3_warm_start --seeds 1 --episodes 3 --eval-every 1 $mp --ray --out $out
