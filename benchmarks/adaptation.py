@@ -23,6 +23,7 @@ import csv
 import dataclasses
 import math
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -274,6 +275,9 @@ def aggregate(rows: list[dict[str, Any]], key: str = "improvement_pct", reps: in
             values = values[np.isfinite(values)]
             if len(values) == 0:
                 continue
+            # The same CSV always gives the same intervals. rliable 1.2 hands its random_state to
+            # arch 7, which ignores it and draws from NumPy's global generator: seed that one.
+            np.random.seed(0)
             point, interval = rly.get_interval_estimates(
                 {algo: values.reshape(-1, 1)}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps
             )
@@ -350,7 +354,8 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
         ax.set_yticks([])
     axes[0][0].legend(fontsize=6, loc="lower left")
     fig.tight_layout()
-    png = csv_path.with_name(f"trajectories_{algo}.png")
+    # Sweep labels such as "lola[learning_rate=0.1]" hold characters that break file names and markdown links.
+    png = csv_path.with_name(f"trajectories_{re.sub(r'[^A-Za-z0-9_.-]+', '_', algo).strip('_')}.png")
     fig.savefig(png, dpi=120)
     plt.close(fig)
     return png
@@ -406,7 +411,7 @@ def write_report(csv_path: Path, command: str) -> Path:
     for algo in sorted({r["algo"] for r in rows}):
         png = plot_maze_trajectories(csv_path, algo)
         if png is not None:
-            lines += ["", f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:", "", f"![{algo}]({png.name})"]
+            lines += ["", f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:", "", f"![trajectories]({png.name})"]
     report = out_dir / "adaptation.md"
     report.write_text("\n".join(lines) + "\n")
     return report

@@ -161,9 +161,11 @@ def main(argv: list[str] | None = None) -> str:
     bfm, bfm_line = resolve_bfm(args.bfm, args.env)
 
     rows: list[tuple[str, int, float, str]] = []
+    rates: dict[str, float] = {}
 
-    def row(name: str, n: int, rate: float, target: str = "") -> None:
+    def row(name: str, n: int, rate: float, target: str = "", key: str = "") -> None:
         rows.append((name, n, rate, target))
+        rates[key or name] = rate
         print(f"{name}: {rate:,.0f} env steps/s ({n} steps)", flush=True)
 
     raw = raw_single(args.env, steps["raw"], WARMUP_STEPS["raw"])
@@ -184,14 +186,14 @@ def main(argv: list[str] | None = None) -> str:
     ):
         torch.set_float32_matmul_precision("medium" if key.endswith("_medium") else "highest")
         rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key])
-        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key != "rela_pd4" else "")
+        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key != "rela_pd4" else "", key=key)
     torch.set_float32_matmul_precision("highest")
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "**not met**"
 
     ratio = lola_rate / raw
-    rela_rate, rela_medium_rate = rows[3][2], rows[5][2]
+    rela_rate, rela_medium_rate = rates["rela"], rates["rela_medium"]
     lines = [
         f"# Env steps per second on `{args.env}`",
         "",

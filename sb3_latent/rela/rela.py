@@ -282,8 +282,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         (paper: 0 or 5000). Replaces SB3's ``learning_starts``: no uniform random actions.
     :param critic_warmup_steps: after the warm start, this many updates train the critic
         alone while z stays at its initial value, so the residual critic learns the zero-shot
-        policy's own errors before the first z step (a remedy for ReLA's early drop, which the
-        paper leaves open: the first z steps then follow a fitted critic, not a random one).
+        policy's own errors before the first z step (a candidate remedy for ReLA's early drop,
+        which the paper leaves open; on the pointmass benchmark it did not remove the drop:
+        ``benchmarks/results/adaptation_cpu/adaptation.md``).
     :param batch_size: minibatch size.
     :param tau: Polyak rate of the critic targets.
     :param gamma: discount; default the BFM's, the only one consistent with psi^T w_r.
@@ -435,7 +436,8 @@ class ReLA(BFMAdaptationMixin, TD3):
             # psi(s, a, z_r)^T w_r of the stored transitions, cached by BaseValueReplayBuffer.
             base_q = getattr(data, "base_values", None) if self._use_cached_base_values() else None
 
-            actor_step = self._n_updates % self.policy_delay == 0 and self._n_updates > self.critic_warmup_steps
+            delayed_step = self._n_updates % self.policy_delay == 0
+            actor_step = delayed_step and self._n_updates > self.critic_warmup_steps
             # pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r serve both the TD target (detached) and,
             # on actor steps, the actor loss over the batch's next states s' (visited states,
             # like s): one actor and one psi forward per update instead of two each.
@@ -470,7 +472,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
                     actor_losses.append(actor_loss.item())
-            if self._n_updates % self.policy_delay == 0:
+            if delayed_step:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
