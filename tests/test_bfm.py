@@ -12,6 +12,7 @@ import torch
 
 from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, FBTrainer, InferenceBuffer, OfflineReplay, load_bfm
 from sb3_latent.bfm import base as bfm_base
+from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.trainer import TRAINER_FILE
 
 OBS_DIM, ACTION_DIM = 4, 2
@@ -212,3 +213,18 @@ def test_bf16_mixed_precision_trains_fp32_weights(replay):
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())
     with pytest.raises(ValueError, match="precision 'fp16'"):
         FBTrainer(make_model(), precision="fp16")
+
+
+def test_project_to_cap_moves_only_latents_outside_the_cap():
+    d, min_cos = 6, 0.9
+    center = torch.tensor([2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    inside = torch.tensor([1.0, 0.2, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(project_to_cap(inside, center, min_cos), np.sqrt(d) * inside / inside.norm(), rtol=1e-6)
+    outside = torch.tensor([0.1, 1.0, -1.0, 0.0, 0.0, 0.0])
+    projected = project_to_cap(outside, center, min_cos)
+    assert projected.norm().item() == pytest.approx(np.sqrt(d), rel=1e-6)
+    assert torch.nn.functional.cosine_similarity(projected, center, dim=0).item() == pytest.approx(min_cos, abs=1e-6)
+    # On the great circle through the centre and z: the part orthogonal to the centre keeps its direction.
+    orthogonal = projected.clone()
+    orthogonal[0] = 0.0
+    np.testing.assert_allclose(orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6)

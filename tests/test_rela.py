@@ -139,6 +139,26 @@ def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, critic_warmup_steps=-1)
 
 
+def test_trust_region_keeps_z_near_z_r(bfm):
+    def cos_to_z_r(model: ReLA) -> float:
+        return float(np.dot(model.z, model.z_r) / (np.linalg.norm(model.z) * np.linalg.norm(model.z_r)))
+
+    # A large step size moves z far from z_r within a few dozen steps...
+    free = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.05, action_noise=noise(), **FAST)
+    free.learn(80)
+    assert cos_to_z_r(free) < 0.99
+    # ...unless the trust region holds it on the cap around z_r, on the sphere.
+    bounded = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.05, trust_region_min_cos=0.99, action_noise=noise(), **FAST)
+    bounded.learn(80)
+    assert not np.allclose(bounded.z, bounded.z_r)
+    assert cos_to_z_r(bounded) >= 0.99 - 1e-5
+    assert np.linalg.norm(bounded.z) == pytest.approx(np.sqrt(bfm.z_dim), rel=1e-5)
+    with pytest.raises(ValueError, match="trust_region_min_cos"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=1.5)
+    with pytest.raises(ValueError, match="adapt='z'"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=0.9, adapt="actor")
+
+
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, warm_start_steps=60, **FAST)
     model.learn(60)

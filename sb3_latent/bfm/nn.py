@@ -19,6 +19,25 @@ def project_to_sphere(x: torch.Tensor) -> torch.Tensor:
     return math.sqrt(x.shape[-1]) * F.normalize(x, dim=-1)
 
 
+def project_to_cap(z: torch.Tensor, center: torch.Tensor, min_cos: float) -> torch.Tensor:
+    """The point of the sqrt(d) sphere closest to ``z`` whose cosine similarity to ``center`` is
+    at least ``min_cos``: ``z`` projected onto the sphere if it is inside that cap, else the
+    cap's boundary point on the great circle through ``center`` and ``z``.
+
+    :param z: ``[d]`` (any norm).
+    :param center: ``[d]`` the cap's centre (any norm).
+    :param min_cos: the smallest cosine allowed, in [-1, 1].
+    :return: ``[d]`` on the sqrt(d) sphere.
+    """
+    direction, center = F.normalize(z, dim=-1), F.normalize(center, dim=-1)
+    cos = torch.dot(direction, center)
+    if cos >= min_cos:
+        return project_to_sphere(direction)
+    # The unit vector orthogonal to the centre in the plane of (centre, z).
+    tangent = F.normalize(direction - cos * center, dim=-1)
+    return project_to_sphere(min_cos * center + math.sqrt(1.0 - min_cos**2) * tangent)
+
+
 class EnsembleLinear(nn.Module):
     """``n`` independent linear layers applied to ``[n, batch, in]`` (or broadcast ``[batch, in]``) inputs."""
 

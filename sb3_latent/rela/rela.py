@@ -40,6 +40,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_latent.bfm.base import BaseBFM, load_bfm
+from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.pretrained import default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
@@ -285,6 +286,11 @@ class ReLA(BFMAdaptationMixin, TD3):
         policy's own errors before the first z step (a candidate remedy for ReLA's early drop,
         which the paper leaves open; on the pointmass benchmark it did not remove the drop:
         ``benchmarks/results/adaptation_cpu/adaptation.md``).
+    :param trust_region_min_cos: if set, after every z step z is projected onto the cap of
+        the sphere where its cosine similarity to z_r is at least this value (a trust region on
+        z, the second remedy tried for the early drop). Why: the frozen base critic
+        psi(s, a, z_r)^T w_r is the value of pi_{z_r}, so its action-gradient is a trustworthy
+        improvement direction only for policies close to pi_{z_r}. Only with ``adapt="z"``.
     :param batch_size: minibatch size.
     :param tau: Polyak rate of the critic targets.
     :param gamma: discount; default the BFM's, the only one consistent with psi^T w_r.
@@ -324,6 +330,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         buffer_size: int = 1_000_000,
         warm_start_steps: int = 0,
         critic_warmup_steps: int = 0,
+        trust_region_min_cos: float | None = None,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -354,6 +361,12 @@ class ReLA(BFMAdaptationMixin, TD3):
         if critic_warmup_steps < 0:
             raise ValueError(f"critic_warmup_steps={critic_warmup_steps}: expected >= 0")
         self.critic_warmup_steps = critic_warmup_steps
+        if trust_region_min_cos is not None:
+            if adapt != "z":
+                raise ValueError(f"trust_region_min_cos bounds the latent z: it needs adapt='z', got adapt={adapt!r}")
+            if not -1.0 <= trust_region_min_cos <= 1.0:
+                raise ValueError(f"trust_region_min_cos={trust_region_min_cos}: expected a cosine in [-1, 1]")
+        self.trust_region_min_cos = trust_region_min_cos
         self._nonfinite_skips = {"critic": 0, "actor": 0}
         super().__init__(
             policy,
@@ -471,6 +484,9 @@ class ReLA(BFMAdaptationMixin, TD3):
                 self.critic.requires_grad_(True)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
+                    if self.trust_region_min_cos is not None:
+                        with th.no_grad():
+                            self.actor.z.copy_(project_to_cap(self.actor.z, policy.z_r, self.trust_region_min_cos))
                     actor_losses.append(actor_loss.item())
             if delayed_step:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
