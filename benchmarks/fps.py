@@ -38,8 +38,8 @@ from sb3_latent.envs.suite import parse_env_id
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
 #: Env steps timed per row (sized for about 3 minutes in all on one busy CPU core).
 DEFAULT_STEPS = {
-    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 1_500, "rela_pd4": 2_500, "rela_medium": 2_000, "td3i": 600,
-    "td3i_medium": 1_000,
+    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 1_500, "rela_pd4": 2_500, "rela_medium": 2_000,
+    "rela_medium_2threads": 2_500, "td3i": 600, "td3i_medium": 1_000,
 }
 #: Untimed warm-up steps per row.
 WARMUP_STEPS = {key: 100 for key in DEFAULT_STEPS} | {"raw": 500, "vec": 1_000, "lola": 1_000}
@@ -177,23 +177,27 @@ def main(argv: list[str] | None = None) -> str:
     row(f"LoLA (defaults: {lola.n_trajectories} trajectories x {lola.lookahead_horizon} steps per update)", n, lola_rate, f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single")
 
     medium = ", fp32 matmuls in bf16 (`torch.set_float32_matmul_precision('medium')`)"
-    for key, name, algo, kwargs in (
-        ("rela", "ReLA, UTD 1 (defaults: batch 256, policy_delay 1)", ReLA, {}),
-        ("rela_pd4", "ReLA, UTD 1, policy_delay 4 (batch 256)", ReLA, {"policy_delay": 4}),
-        ("rela_medium", "ReLA, UTD 1 (defaults)" + medium, ReLA, {}),
-        ("td3i", "TD3(I) (`TD3Init`, defaults: batch 256, 2x1024 critic)", TD3Init, {}),
-        ("td3i_medium", "TD3(I) (defaults)" + medium, TD3Init, {}),
+    # (key, label, algorithm, constructor arguments, fp32 matmul precision, torch threads or None for --threads)
+    for key, name, algo, kwargs, precision, threads in (
+        ("rela", "ReLA, UTD 1 (defaults: batch 256, policy_delay 1)", ReLA, {}, "highest", None),
+        ("rela_pd4", "ReLA, UTD 1, policy_delay 4 (batch 256)", ReLA, {"policy_delay": 4}, "highest", None),
+        ("rela_medium", "ReLA, UTD 1 (defaults)" + medium, ReLA, {}, "medium", None),
+        ("rela_medium_2threads", "ReLA, UTD 1 (defaults)" + medium + ", 2 torch threads", ReLA, {}, "medium", 2),
+        ("td3i", "TD3(I) (`TD3Init`, defaults: batch 256, 2x1024 critic)", TD3Init, {}, "highest", None),
+        ("td3i_medium", "TD3(I) (defaults)" + medium, TD3Init, {}, "medium", None),
     ):
-        torch.set_float32_matmul_precision("medium" if key.endswith("_medium") else "highest")
+        torch.set_float32_matmul_precision(precision)
+        torch.set_num_threads(threads or args.threads)
         rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key])
         row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key != "rela_pd4" else "", key=key)
     torch.set_float32_matmul_precision("highest")
+    torch.set_num_threads(args.threads)
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "**not met**"
 
     ratio = lola_rate / raw
-    rela_rate, rela_medium_rate = rates["rela"], rates["rela_medium"]
+    rela_rate, rela_medium_rate, rela_2threads_rate = rates["rela"], rates["rela_medium"], rates["rela_medium_2threads"]
     lines = [
         f"# Env steps per second on `{args.env}`",
         "",
@@ -208,8 +212,9 @@ def main(argv: list[str] | None = None) -> str:
         "",
         f"- LoLA / raw single env: **{ratio:.2f}x** (target >= {LOLA_RAW_RATIO_TARGET}x: {verdict(ratio >= LOLA_RAW_RATIO_TARGET)})",
         f"- LoLA: {lola_rate:,.0f} steps/s (target >= {LOLA_TARGET:,}: {verdict(lola_rate >= LOLA_TARGET)})",
-        f"- ReLA at UTD 1: {rela_rate:,.1f} steps/s in fp32, {rela_medium_rate:,.1f} with bf16 matmuls "
-        f"(target >= {RELA_TARGET}: {verdict(rela_rate >= RELA_TARGET)} / {verdict(rela_medium_rate >= RELA_TARGET)})",
+        f"- ReLA at UTD 1: {rela_rate:,.1f} steps/s in fp32, {rela_medium_rate:,.1f} with bf16 matmuls, "
+        f"{rela_2threads_rate:,.1f} with bf16 matmuls on 2 threads (target >= {RELA_TARGET}: "
+        f"{verdict(rela_rate >= RELA_TARGET)} / {verdict(rela_medium_rate >= RELA_TARGET)} / {verdict(rela_2threads_rate >= RELA_TARGET)})",
         "",
     ]
     text = "\n".join(lines)

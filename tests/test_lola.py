@@ -13,6 +13,7 @@ from sb3_latent import BFMLatentEnv, LoLA
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import DMCVectorEnv
 from sb3_latent.lola import LatentGaussianPolicy, rloo_advantages, rloo_gradient
+from sb3_latent.lola.lola import batched_policy
 
 # Tiny updates: 2 start states x 2 latents x 10 steps = 40 env steps.
 TINY = {"n_trajectories": 4, "n_latents_per_state": 2, "lookahead_horizon": 10}
@@ -107,6 +108,14 @@ def test_lookahead_returns_match_a_manual_rollout(env):
     no_bootstrap = LoLA("BFMPolicy", env, gamma=0.9, bootstrap=False, seed=0, **TINY)
     plain = no_bootstrap.collect_lookahead_returns(np.stack([start, start]), latents, _NoCallback())
     assert not torch.allclose(plain, returns)
+
+
+def test_batched_policy_matches_the_bfm_policy():
+    bfm = small_fb()
+    act = batched_policy(bfm, 6)
+    obs, z = torch.randn(6, bfm.obs_dim), bfm.sample_z(6)
+    assert isinstance(act, torch.jit.ScriptModule)  # the fast path, not the eager fallback
+    torch.testing.assert_close(act(obs, z), bfm.act(obs, z, deterministic=True), rtol=1e-5, atol=1e-5)
 
 
 class _NoCallback:

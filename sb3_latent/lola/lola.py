@@ -101,13 +101,14 @@ class _DeterministicPolicy(th.nn.Module):
 
 def batched_policy(bfm: BaseBFM, n: int) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
     """The deterministic ``pi_z(s)`` of a batch of ``n`` (observations ``[n, obs_dim]``, latents
-    ``[n, d]``): ``bfm.act`` traced once for that shape, which cuts the per-step cost of the
-    eager call by a third to a half at LoLA's batch sizes; ``bfm.act`` itself where a model
-    cannot be traced.
+    ``[n, d]``): ``bfm.act`` traced once for that shape, then frozen and passed through
+    ``torch.jit.optimize_for_inference``; ``bfm.act`` itself where a model cannot be traced.
 
-    The trace goes through a module holding the BFM, so a model whose weights still require
-    grad (one built in memory rather than loaded) is traced too; tracing a closure over it
-    fails on such weights and used to fall back to the slow eager call.
+    At LoLA's batch sizes the eager call is dominated by per-op overhead: tracing cuts it by a
+    third to a half, and freezing (the weights become constants: the BFM is frozen during
+    adaptation) with the inference passes by another quarter. The outputs match ``bfm.act`` up
+    to float rounding (about 1e-6). The trace goes through a module holding the BFM, so a model
+    whose weights still require grad (one built in memory rather than loaded) is traced too.
     """
 
     def act(obs: th.Tensor, z: th.Tensor) -> th.Tensor:
@@ -120,9 +121,15 @@ def batched_policy(bfm: BaseBFM, n: int) -> Callable[[th.Tensor, th.Tensor], th.
             # torch >= 2.10 marks jit.trace deprecated; it has no cheap replacement on CPU
             # yet (torch.compile needs a compiler and seconds of warm-up, and was no faster here).
             warnings.simplefilter("ignore", DeprecationWarning)
-            return th.jit.trace(_DeterministicPolicy(bfm), example, check_trace=False)
+            traced = th.jit.trace(_DeterministicPolicy(bfm), example, check_trace=False)
     except RuntimeError:
         return act
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return th.jit.optimize_for_inference(th.jit.freeze(traced.eval()))
+    except RuntimeError:
+        return traced
 
 
 @dataclass
@@ -337,8 +344,11 @@ class LoLA(BaseAlgorithm):
         store_step = np.random.randint(1, self.lookahead_horizon + 1)
         device = bfm.device
         for step in range(1, self.lookahead_horizon + 1):
-            action = task.act(th.from_numpy(obs).to(device), z)
-            obs, reward, _, _, _ = task.rollout_env.step(action.cpu().numpy())
+            # inference_mode rather than no_grad: skipping autograd's version and view tracking cuts
+            # a quarter of the cost of this small batched forward, the largest cost of a step.
+            with th.inference_mode():
+                action = task.act(th.from_numpy(obs).to(device), z).cpu().numpy()
+            obs, reward, _, _, _ = task.rollout_env.step(action)
             returns += discount * reward
             discount *= task.gamma
             if step == store_step:
