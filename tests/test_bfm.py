@@ -1,5 +1,6 @@
 """FB: contracts, training, checkpoints (round trip, resume, every bad input)."""
 
+import dataclasses
 import json
 import math
 import os
@@ -228,3 +229,16 @@ def test_project_to_cap_moves_only_latents_outside_the_cap():
     orthogonal = projected.clone()
     orthogonal[0] = 0.0
     np.testing.assert_allclose(orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6)
+
+
+@pytest.mark.parametrize("pessimism", [0.0, 1.0])
+def test_actor_pessimism_combines_the_twin_heads(pessimism):
+    torch.manual_seed(0)
+    model = FBModel(OBS_DIM, ACTION_DIM, dataclasses.replace(TINY, actor_pessimism=pessimism))
+    trainer = FBTrainer(model)
+    obs, z = torch.rand(9, OBS_DIM), model.sample_z(9)
+    heads = (model.forward_net(obs, model.actor(obs, z), z) * z).sum(-1)
+    expected = heads.mean(0) if pessimism == 0 else heads.min(0).values
+    loss, q = trainer._actor_loss(obs, z)
+    torch.testing.assert_close(q, expected.mean())
+    torch.testing.assert_close(loss, -expected.mean())

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from sb3_latent.bfm.fb import combine_target_heads, fb_loss_terms, orthonormality_loss
+from sb3_latent.bfm.fb import combine_twin_heads, fb_loss_terms, orthonormality_loss
 
 
 def test_fb_loss_recovers_the_tabular_successor_measure():
@@ -51,7 +51,7 @@ def test_orthonormality_loss_is_minimal_for_orthonormal_features():
 
 def test_target_pessimism_spans_min_to_mean_of_the_twin_heads():
     heads = torch.randn(2, 5, 5)
-    torch.testing.assert_close(combine_target_heads(heads, 1.0), heads.min(0).values)
-    torch.testing.assert_close(combine_target_heads(heads, 0.0), heads.mean(0))
-    half = combine_target_heads(heads, 0.5)
+    torch.testing.assert_close(combine_twin_heads(heads, 1.0), heads.min(0).values)
+    torch.testing.assert_close(combine_twin_heads(heads, 0.0), heads.mean(0))
+    half = combine_twin_heads(heads, 0.5)
     assert (half <= heads.mean(0)).all() and (half >= heads.min(0).values).all()

@@ -39,6 +39,8 @@ class FBConfig:
         mean_k M'_k - target_pessimism * |M'_1 - M'_2| / 2, i.e. 1 is their minimum (TD3's
         clipped double-Q) and 0 their mean. The minimum, taken entry by entry of the n x n
         measure at every TD step, compounds into an underestimate of the far-away measure.
+    :param actor_pessimism: the same combination of the twin heads' Q = F_k^T z in the actor
+        loss: 1 maximises their minimum, 0 their mean (the reference FB implementation uses 0.5).
     :param actor_noise: std of TD3's target-policy smoothing noise (and of ``act(deterministic=False)``).
     :param actor_noise_clip: clip of that noise.
     :param weight_ema: decay of the exponential moving average of the weights kept as the
@@ -59,6 +61,7 @@ class FBConfig:
     ortho_coef: float = 1.0
     goal_prob: float = 0.5
     target_pessimism: float = 1.0
+    actor_pessimism: float = 1.0
     actor_noise: float = 0.2
     actor_noise_clip: float = 0.3
     weight_ema: float = 0.999
@@ -167,9 +170,9 @@ def fb_loss_terms(
     return 0.5 * _off_diagonal_mean_square(diff, diff_diag).sum(), -diff_diag.mean(-1).sum()
 
 
-def combine_target_heads(heads: torch.Tensor, pessimism: float) -> torch.Tensor:
-    """mean_k - pessimism * |head_1 - head_2| / 2 of twin target heads ``[2, ...]``: their
-    minimum for ``pessimism=1``, their mean for 0 (``FBConfig.target_pessimism``)."""
+def combine_twin_heads(heads: torch.Tensor, pessimism: float) -> torch.Tensor:
+    """mean_k - pessimism * |head_1 - head_2| / 2 of twin heads ``[2, ...]``: their minimum for
+    ``pessimism=1``, their mean for 0 (``FBConfig.target_pessimism`` and ``actor_pessimism``)."""
     combined = heads.mean(0)
     if pessimism:
         combined = combined - pessimism * (heads[0] - heads[1]).abs() / 2
@@ -188,7 +191,8 @@ class FBTrainer(BaseTrainer):
 
     One :meth:`update` is the FB step (TD loss on the off-diagonal of F^T B plus the diagonal
     term, and B's orthonormality loss) followed by the TD3-style actor step that maximises
-    min_k F_k(s, pi(s, z), z)^T z. Forward passes are shared where the maths allows: B(s') of
+    the twin heads' F_k(s, pi(s, z), z)^T z combined by ``actor_pessimism`` (default: their
+    minimum). Forward passes are shared where the maths allows: B(s') of
     the batch gives both the measure and the goal latents; the twin heads run as one batched
     matmul; F's weight gradients are switched off during the actor step, so its backward only
     goes through F to the action.
@@ -245,7 +249,7 @@ class FBTrainer(BaseTrainer):
             next_action = (model.actor(batch.next_obs, z) + noise).clamp(-1.0, 1.0)
             target_forward = self.target_forward(batch.next_obs, next_action, z)  # [2, n, d]
             target_heads = torch.matmul(target_forward, self.target_backward(batch.next_obs).T)  # [2, n, n]
-            target_m = combine_target_heads(target_heads, config.target_pessimism)
+            target_m = combine_twin_heads(target_heads, config.target_pessimism)
         forward = model.forward_net(batch.obs, batch.action, z)  # [2, n, d]
         fb_offdiag, fb_diag = fb_loss_terms(forward, backward, target_m, config.discount * batch.discount)
         ortho_loss = orthonormality_loss(backward)
@@ -254,7 +258,7 @@ class FBTrainer(BaseTrainer):
 
     def _actor_loss_eager(self, obs: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         action = self.model.actor(obs, z)
-        q = (self.model.forward_net(obs, action, z) * z).sum(-1).min(0).values
+        q = combine_twin_heads((self.model.forward_net(obs, action, z) * z).sum(-1), self.model.config.actor_pessimism)
         return -q.mean(), q.mean()
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
