@@ -361,10 +361,35 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
     return png
 
 
+def split_variants(rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
+    """(algorithms run on the whole grid, variants run on only part of it). IQMs over different
+    runs are not comparable, so the variants (e.g. a remedy tried on 3 of 7 tasks) get their own
+    plot and table, next to their base algorithm on the same runs."""
+    grids = {algo: {(r["task"], r["seed"]) for r in rows if r["algo"] == algo} for algo in sorted({r["algo"] for r in rows})}
+    largest = max(len(cells) for cells in grids.values())
+    full = [algo for algo, cells in grids.items() if len(cells) == largest]
+    return full, [algo for algo in grids if algo not in full]
+
+
+def improvement_lines(rows: list[dict[str, Any]], improvement: dict[str, dict[int, tuple[float, float, float]]]) -> list[str]:
+    lines = ["| algo | episodes | IQM improvement % [95% CI] | mean return | runs in % |", "|---|---|---|---|---|"]
+    for algo, points in improvement.items():
+        for episodes in sorted({r["episodes"] for r in rows if r["algo"] == algo}):
+            cell = [r for r in rows if r["algo"] == algo and r["episodes"] == episodes]
+            finite = sum(np.isfinite(r["improvement_pct"]) for r in cell)
+            iqm = points.get(episodes)
+            text = f"{iqm[0]:+.1f} [{iqm[1]:+.1f}, {iqm[2]:+.1f}]" if iqm else "n/a"
+            lines.append(f"| {algo} | {episodes} | {text} | {np.mean([r['return_mean'] for r in cell]):.1f} | {finite}/{len(cell)} |")
+    return lines
+
+
 def write_report(csv_path: Path, command: str) -> Path:
     """The markdown table (IQM improvement and return per algorithm and evaluation point) and
-    the two plots (paper Figure 4 top and bottom)."""
-    rows = read_rows(csv_path)
+    the two plots (paper Figure 4 top and bottom); variants run on part of the grid get a third
+    plot and a table beside their base algorithm on the same runs."""
+    all_rows = read_rows(csv_path)
+    full, variants = split_variants(all_rows)
+    rows = [r for r in all_rows if r["algo"] in full]
     improvement = aggregate(rows, "improvement_pct")
     cosine = aggregate(rows, "cos_sim_zr")
     out_dir = csv_path.parent
@@ -384,16 +409,18 @@ def write_report(csv_path: Path, command: str) -> Path:
         "",
         "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",
         "",
-        "| algo | episodes | IQM improvement % [95% CI] | mean return | runs in % |",
-        "|---|---|---|---|---|",
+        *improvement_lines(rows, improvement),
     ]
-    for algo, points in improvement.items():
-        for episodes in sorted({r["episodes"] for r in rows if r["algo"] == algo}):
-            cell = [r for r in rows if r["algo"] == algo and r["episodes"] == episodes]
-            finite = sum(np.isfinite(r["improvement_pct"]) for r in cell)
-            iqm = points.get(episodes)
-            text = f"{iqm[0]:+.1f} [{iqm[1]:+.1f}, {iqm[2]:+.1f}]" if iqm else "n/a"
-            lines.append(f"| {algo} | {episodes} | {text} | {np.mean([r['return_mean'] for r in cell]):.1f} | {finite}/{len(cell)} |")
+    if variants:
+        cells = {(r["task"], r["seed"]) for r in all_rows if r["algo"] in variants}
+        bases = {algo.split("[")[0] for algo in variants}
+        variant_rows = [r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)]
+        variant_improvement = aggregate(variant_rows, "improvement_pct")
+        plot_curves(variant_improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement_variants.png")
+        variant_tasks = sorted({task.split("-")[1] for task, _ in cells})
+        lines += ["", f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
+                  "", "![variants](improvement_variants.png)", "", *improvement_lines(variant_rows, variant_improvement)]
+    rows = all_rows
     lines += ["", "Per task: zero-shot and final return, mean over seeds (min-max in brackets).", "",
               "| algo | task | seeds | episodes | zero-shot | final return |", "|---|---|---|---|---|---|"]
     for algo in sorted({r["algo"] for r in rows}):

@@ -75,3 +75,11 @@ def test_set_sweeps_the_grid_of_its_axes():
     assert adaptation.RunSpec("m", "t", "lola", 0, 2, 1, 2).name == "lola"
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         adaptation.parse_sweep(["learning_rate"])
+
+
+def test_variants_on_part_of_the_grid_are_reported_apart():
+    adaptation = load_script()
+    rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]
+    rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
+    assert adaptation.split_variants(rows) == (["lola", "rela"], ["rela[trust_region_min_cos=0.99]"])
+    assert adaptation.split_variants(rows[:12]) == (["lola", "rela"], [])
