@@ -110,7 +110,7 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
         residual = model.critic(obs, action)[0]
         model.policy.set_training_mode(False)
         predicted, _ = model.predict(obs.numpy(), deterministic=True)
-    np.testing.assert_allclose(predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6)
+    np.testing.assert_allclose(predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6)  # float32 rounding of two matmul paths
     assert residual.shape == (16, 1)
 
 
