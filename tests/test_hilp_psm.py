@@ -18,7 +18,9 @@ from sb3_latent.bfm import (
     PSMConfig,
     PSMModel,
     PSMTrainer,
+    infer_task_z,
     load_bfm,
+    load_pretrained,
 )
 from sb3_latent.bfm.psm import codebook_action
 from sb3_latent.bfm.train import MODELS
@@ -179,3 +181,13 @@ def test_paper_table_values():
     assert (hilp.expectile, hilp.feature_discount, hilp.feature_tau, hilp.lr_features) == (0.5, 0.98, 0.005, 1e-5)
     psm = PSMConfig.preset("paper", "walker")
     assert (psm.z_dim, psm.codebook_size, psm.feature_steps, psm.ortho_coef) == (100, 2**16, 400_000, 1.0)
+
+
+def test_the_shipped_hilp_model_loads_and_infers_task_latents():
+    bfm = load_pretrained("pointmass_maze_hilp")
+    assert bfm.kind == "hilp" and (bfm.obs_dim, bfm.action_dim, bfm.z_dim) == (4, 2, 50)
+    z_top_left = infer_task_z(bfm, "sb3_latent/pointmass_maze-reach_top_left-v0")
+    z_bottom_right = infer_task_z(bfm, "sb3_latent/pointmass_maze-reach_bottom_right-v0")
+    assert z_top_left.norm().item() == pytest.approx(math.sqrt(50), rel=1e-5)
+    # Opposite corners of the maze get clearly different latents.
+    assert torch.nn.functional.cosine_similarity(z_top_left, z_bottom_right, dim=0) < 0.9
