@@ -43,6 +43,13 @@ FIELDS = [
 EPISODE_STEPS = 1000
 
 
+def bfm_folder(bfm: str) -> Path:
+    """The checkpoint folder of a grid's ``bfm`` key: a folder path, or a shipped model's name."""
+    from sb3_latent.bfm.pretrained import pretrained_path
+
+    return Path(bfm) if Path(bfm).is_dir() else pretrained_path(bfm)
+
+
 def searches_latents(model) -> bool:
     """Whether the model's policy is pi_z of the frozen BFM for one adapted z (LoLA, ReLA),
     as opposed to trained action-space weights (TD3(I), WSRL, ReLA-a) or a state-dependent
@@ -100,7 +107,7 @@ def build_model(spec: RunSpec):
     from sb3_latent.latent_env import BFMLatentEnv, latent_env_id
     from sb3_latent.zoo import LATENT_ACTION_ALGOS, algorithms
 
-    env = BFMLatentEnv(spec.task, bfm=spec.bfm, seed=spec.seed)
+    env = BFMLatentEnv(spec.task, bfm=bfm_folder(spec.bfm), seed=spec.seed)
     latent = spec.algo in LATENT_ACTION_ALGOS
     params = zoo_hyperparams(spec.algo, latent_env_id(*parse_env_id(spec.task)) if latent else spec.task)
     params.pop("n_timesteps", None)
@@ -176,8 +183,12 @@ def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
     rows: list[dict[str, Any]] = []
     zero_shot = None
     for episodes in range(0, spec.episodes + 1, spec.eval_every):
-        if episodes:
-            model.learn(spec.eval_every * EPISODE_STEPS, reset_num_timesteps=False)
+        # Learn up to the point's cumulative budget. An algorithm that steps in blocks (one LoLA
+        # update is k x m x n env steps) may pass it by less than one block; the overshoot does
+        # not accumulate, and ``env_steps`` records the true count.
+        remaining = episodes * EPISODE_STEPS - model.num_timesteps
+        if remaining > 0:
+            model.learn(remaining, reset_num_timesteps=False)
         returns, cos = evaluate(model, env, spec.eval_episodes, seed=10_000 + spec.seed)
         zero_shot = returns.mean() if zero_shot is None else zero_shot
         improvement = 100.0 * (returns.mean() - zero_shot) / abs(zero_shot) if abs(zero_shot) >= 1.0 else math.nan
@@ -334,7 +345,7 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
         return None
     fig, axes = plt.subplots(1, len(cells), figsize=(2.6 * len(cells), 2.9), squeeze=False)
     for ax, (bfm_path, task) in zip(axes[0], cells):
-        bfm = load_bfm(bfm_path)
+        bfm = load_bfm(bfm_folder(bfm_path))
         z = torch.stack([infer_task_z(bfm, task), torch.as_tensor(latents[f"{algo}|{task}|{seed}"])])
         envs = gym.make_vec(task, num_envs=2)
         obs, _ = envs.reset(seed=[7, 7])
@@ -449,7 +460,8 @@ def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     from sb3_latent.envs import TASKS, env_id
 
     preset = PRESETS[args.preset]
-    bfm = str(pretrained_path(args.bfm)) if not Path(args.bfm).is_dir() else args.bfm
+    # A shipped model is keyed by its name (the CSV then resumes on any clone), a folder by its path.
+    bfm = args.bfm if Path(args.bfm).is_dir() else pretrained_path(args.bfm).name
     domain = args.domain
     tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else TASKS[domain])]
     seeds = range(args.seed_offset, args.seed_offset + (args.seeds if args.seeds is not None else preset["seeds"]))

@@ -6,7 +6,7 @@
 # TD3s train at ~80 and ~25 env steps/s here (bf16 matmuls), which sets their budgets.
 # About 80 min in all on 2 cores.
 # Another BFM: BFM=<checkpoint or shipped name> OUT=<folder> bash benchmarks/first_results.sh
-# (e.g. the candidate in benchmarks/results/adaptation_cpu_candidate/).
+# (e.g. the previous model's grid in benchmarks/results/adaptation_cpu_previous_model/).
 set -euo pipefail
 out=${OUT:-benchmarks/results/adaptation_cpu}
 bfm=${BFM:+--bfm $BFM}

@@ -38,8 +38,8 @@ from sb3_latent.envs.suite import parse_env_id
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
 #: Env steps timed per row (sized for about 3 minutes in all on one busy CPU core).
 DEFAULT_STEPS = {
-    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 1_500, "rela_pd4": 2_500, "rela_medium": 2_000,
-    "rela_medium_2threads": 2_500, "td3i": 600, "td3i_medium": 1_000,
+    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 2_000, "rela_uncached": 1_500, "rela_pd4": 2_500,
+    "rela_2threads": 2_500, "rela_medium": 2_500, "rela_medium_2threads": 3_000, "td3i": 600, "td3i_medium": 1_000,
 }
 #: Untimed warm-up steps per row.
 WARMUP_STEPS = {key: 100 for key in DEFAULT_STEPS} | {"raw": 500, "vec": 1_000, "lola": 1_000}
@@ -180,7 +180,10 @@ def main(argv: list[str] | None = None) -> str:
     # (key, label, algorithm, constructor arguments, fp32 matmul precision, torch threads or None for --threads)
     for key, name, algo, kwargs, precision, threads in (
         ("rela", "ReLA, UTD 1 (defaults: batch 256, policy_delay 1)", ReLA, {}, "highest", None),
+        ("rela_uncached", "ReLA, UTD 1 (defaults), next-state parts recomputed at every update (`cache_next_state_parts=False`)",
+         ReLA, {"replay_buffer_kwargs": {"cache_next_state_parts": False}}, "highest", None),
         ("rela_pd4", "ReLA, UTD 1, policy_delay 4 (batch 256)", ReLA, {"policy_delay": 4}, "highest", None),
+        ("rela_2threads", "ReLA, UTD 1 (defaults), 2 torch threads", ReLA, {}, "highest", 2),
         ("rela_medium", "ReLA, UTD 1 (defaults)" + medium, ReLA, {}, "medium", None),
         ("rela_medium_2threads", "ReLA, UTD 1 (defaults)" + medium + ", 2 torch threads", ReLA, {}, "medium", 2),
         ("td3i", "TD3(I) (`TD3Init`, defaults: batch 256, 2x1024 critic)", TD3Init, {}, "highest", None),
@@ -189,7 +192,7 @@ def main(argv: list[str] | None = None) -> str:
         torch.set_float32_matmul_precision(precision)
         torch.set_num_threads(threads or args.threads)
         rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key])
-        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key != "rela_pd4" else "", key=key)
+        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached") else "", key=key)
     torch.set_float32_matmul_precision("highest")
     torch.set_num_threads(args.threads)
 
@@ -197,7 +200,11 @@ def main(argv: list[str] | None = None) -> str:
         return "met" if ok else "**not met**"
 
     ratio = lola_rate / raw
-    rela_rate, rela_medium_rate, rela_2threads_rate = rates["rela"], rates["rela_medium"], rates["rela_medium_2threads"]
+    rela_rows = {
+        "fp32": "rela", "fp32, 2 threads": "rela_2threads", "bf16 matmuls": "rela_medium", "bf16 matmuls, 2 threads": "rela_medium_2threads",
+    }
+    rela_rate = rates["rela"]
+    cache_gain = rela_rate / rates["rela_uncached"]
     lines = [
         f"# Env steps per second on `{args.env}`",
         "",
@@ -212,9 +219,9 @@ def main(argv: list[str] | None = None) -> str:
         "",
         f"- LoLA / raw single env: **{ratio:.2f}x** (target >= {LOLA_RAW_RATIO_TARGET}x: {verdict(ratio >= LOLA_RAW_RATIO_TARGET)})",
         f"- LoLA: {lola_rate:,.0f} steps/s (target >= {LOLA_TARGET:,}: {verdict(lola_rate >= LOLA_TARGET)})",
-        f"- ReLA at UTD 1: {rela_rate:,.1f} steps/s in fp32, {rela_medium_rate:,.1f} with bf16 matmuls, "
-        f"{rela_2threads_rate:,.1f} with bf16 matmuls on 2 threads (target >= {RELA_TARGET}: "
-        f"{verdict(rela_rate >= RELA_TARGET)} / {verdict(rela_medium_rate >= RELA_TARGET)} / {verdict(rela_2threads_rate >= RELA_TARGET)})",
+        f"- ReLA at UTD 1 (target >= {RELA_TARGET}): "
+        + ", ".join(f"{label} {rates[key]:,.1f} ({verdict(rates[key] >= RELA_TARGET)})" for label, key in rela_rows.items()),
+        f"- ReLA with / without the cached next-state parts (fp32, same run): **{cache_gain:.2f}x**",
         "",
     ]
     text = "\n".join(lines)

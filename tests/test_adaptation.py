@@ -83,3 +83,33 @@ def test_variants_on_part_of_the_grid_are_reported_apart():
     rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
     assert adaptation.split_variants(rows) == (["lola", "rela"], ["rela[trust_region_min_cos=0.99]"])
     assert adaptation.split_variants(rows[:12]) == (["lola", "rela"], [])
+
+
+def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeypatch):
+    """LoLA learns in blocks (one update = k x m x n env steps): an evaluation point must be
+    labelled with its budget and the overshoot must not accumulate over the points."""
+    import numpy as np
+
+    adaptation = load_script()
+
+    class BlockStepper:
+        block = 2500  # LoLA's default update: 10 trajectories x 250 steps
+
+        def __init__(self):
+            self.num_timesteps = 0
+
+        def learn(self, total_timesteps, reset_num_timesteps=True):
+            target = self.num_timesteps + total_timesteps
+            while self.num_timesteps < target:
+                self.num_timesteps += self.block
+            return self
+
+    monkeypatch.setattr(adaptation, "build_model", lambda spec: (BlockStepper(), None))
+    monkeypatch.setattr(adaptation, "evaluate", lambda model, env, n, seed: (np.ones(n), 1.0))
+    monkeypatch.setattr(adaptation, "final_latent", lambda model, env: None)
+    rows, _ = adaptation.run_one(adaptation.RunSpec("m", "t", "lola", 0, 20, 2, 2))
+    assert [r["episodes"] for r in rows] == list(range(0, 21, 2))
+    for row in rows:
+        budget = row["episodes"] * adaptation.EPISODE_STEPS
+        assert budget <= row["env_steps"] < budget + BlockStepper.block
+    assert rows[-1]["env_steps"] == 20_000

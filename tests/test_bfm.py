@@ -200,6 +200,15 @@ def test_a_failed_save_keeps_the_old_checkpoint(checkpoint, monkeypatch):
     assert [p.name for p in checkpoint.parent.iterdir()] == ["ckpt"]  # no temp folder left behind
 
 
+def test_saving_over_a_folder_keeps_the_users_files_but_no_stale_checkpoint_file(checkpoint):
+    (checkpoint / "README.md").write_text("how this model was made")
+    (checkpoint / TRAINER_FILE).write_bytes(b"state of an older run")
+    make_model(seed=1).save(checkpoint)
+    assert (checkpoint / "README.md").read_text() == "how this model was made"
+    assert not (checkpoint / TRAINER_FILE).exists()  # a checkpoint file of the old model is not carried over
+    load_bfm(checkpoint)
+
+
 def test_not_a_folder_is_named(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint folder"):
         load_bfm(tmp_path / "missing")
@@ -242,3 +251,23 @@ def test_actor_pessimism_combines_the_twin_heads(pessimism):
     loss, q = trainer._actor_loss(obs, z)
     torch.testing.assert_close(q, expected.mean())
     torch.testing.assert_close(loss, -expected.mean())
+
+
+@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
+def test_state_only_parts_reproduce_act_and_successor_features(kind):
+    """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
+    finishing them from those parts must give the full networks' outputs."""
+    from sb3_latent.bfm.train import MODELS
+
+    model_cls, _ = MODELS[kind]
+    torch.manual_seed(0)
+    model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class(z_dim=8, hidden_dim=32, embedding_dim=16)).eval()
+    obs = torch.as_tensor(random_transitions(64)[0])
+    action, z = torch.rand(64, ACTION_DIM) * 2 - 1, model.sample_z(1)[0]
+    with torch.no_grad():
+        for latent in (z, model.sample_z(64)):  # one latent for the batch, or one per row
+            torch.testing.assert_close(model.act_from_observation_part(model.act_observation_part(obs), latent), model.act(obs, latent))
+            torch.testing.assert_close(
+                model.successor_features_from_latent_part(model.successor_latent_part(obs, latent), obs, action),
+                model.successor_features(obs, action, latent),
+            )

@@ -231,7 +231,8 @@ def test_lola_from_the_id_alone():
 @pytest.mark.skipif(not SHIPPED, reason="needs the shipped model sb3_latent/pretrained/pointmass_maze_fb")
 def test_lola_beats_zero_shot_on_the_shipped_model():
     """The main claim on the shipped FB: 20 episodes of interaction (LoLA's defaults, rollouts
-    counted) improve on the zero-shot return of reach_top_left, on average over three seeds."""
+    counted) improve on the zero-shot return of reach_top_left by at least the paper's 10%,
+    on average over three seeds (the benchmark grid measured 376 -> 673-952)."""
     from sb3_latent.bfm import evaluate_latents
 
     env = gym.make(LATENT)
@@ -241,4 +242,4 @@ def test_lola_beats_zero_shot_on_the_shipped_model():
         evaluate_latents(bfm, task, LoLA("BFMPolicy", env, seed=seed).learn(20_000).policy.mu.detach(), 10, seed=100).mean()
         for seed in range(3)
     ]
-    assert np.mean(adapted) > zero_shot, f"adapted {adapted} vs zero-shot {zero_shot:.1f}"
+    assert np.mean(adapted) > 1.1 * zero_shot, f"adapted {adapted} vs zero-shot {zero_shot:.1f}"

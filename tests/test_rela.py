@@ -295,7 +295,7 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
     model.learn(120)
     buffer = model.replay_buffer
     assert isinstance(buffer, BaseValueReplayBuffer)
-    buffer.update_base_values()
+    buffer.update_cache()
     size = buffer.size()
     obs, actions = torch.as_tensor(buffer.observations[:size, 0]), torch.as_tensor(buffer.actions[:size, 0])
     with torch.no_grad():
@@ -304,13 +304,22 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
     data = buffer.sample(16)
     with torch.no_grad():
         torch.testing.assert_close(data.base_values, model.policy.base_q(data.observations, data.actions), rtol=1e-5, atol=1e-6)
+        # The stored state-only parts of s' finish into pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r.
+        next_actions = model.actor(data.next_observations)
+        torch.testing.assert_close(model.actor.forward_from_observation_part(data.next_state_parts["actor"]), next_actions)
+        torch.testing.assert_close(
+            model.policy.base_q(data.next_observations, next_actions, data.next_state_parts["successor"]),
+            model.policy.base_q(data.next_observations, next_actions),
+            rtol=1e-5,
+            atol=1e-5,
+        )
 
     # Saved and reloaded, the buffer recomputes its values with the model it is loaded into.
     model.save_replay_buffer(tmp_path / "buffer")
     other = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST)
     other.load_replay_buffer(tmp_path / "buffer")
     assert other.replay_buffer._n_pending == size
-    other.replay_buffer.update_base_values()
+    other.replay_buffer.update_cache()
     np.testing.assert_allclose(other.replay_buffer.base_values[:size], buffer.base_values[:size], rtol=1e-5, atol=1e-6)
 
     # Same maths as recomputing the base value at every update (SB3's plain buffer).
@@ -323,3 +332,38 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
     np.testing.assert_allclose(z_cached, z_plain, rtol=1e-4, atol=1e-5)
     for a, b in zip(critic_cached, critic_plain):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert not np.allclose(z_cached, ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).z_r, atol=1e-4)  # z moved: the check has teeth
+
+
+def test_next_state_parts_follow_the_adapted_parameters(bfm):
+    """What the buffer stores of s' must not depend on what adaptation trains: with ReLA-a
+    (the actor's weights train) only psi's part is stored; without the residual critic only
+    the actor's; with ``cache_next_state_parts=False`` neither."""
+    cases = [
+        ({}, {"actor", "successor"}),
+        ({"adapt": "actor"}, {"successor"}),
+        ({"residual_critic": False}, {"actor"}),
+        ({"replay_buffer_kwargs": {"cache_next_state_parts": False}}, None),
+    ]
+    for kwargs, expected in cases:
+        model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **{**FAST, **kwargs})
+        model.learn(30)
+        parts = model.replay_buffer.sample(4).next_state_parts
+        assert (None if parts is None else set(parts)) == expected, kwargs
+
+
+def test_replay_cache_fills_when_a_sample_draws_a_new_row(bfm):
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **FAST)
+    model.learn(40)
+    buffer = model.replay_buffer
+    buffer.update_cache()
+    obs = np.zeros((1, 4), np.float32)
+    buffer.add(obs, obs + 0.1, np.zeros((1, 2), np.float32), np.zeros(1), np.zeros(1), [{}])
+    new_row = buffer.pos - 1
+    buffer._get_samples(np.array([0, 1]))  # old rows only: nothing to compute yet
+    assert buffer._n_pending == 1
+    data = buffer._get_samples(np.array([0, new_row]))
+    assert buffer._n_pending == 0
+    with torch.no_grad():
+        expected = model.policy.base_q(torch.as_tensor(obs), torch.zeros(1, 2))
+    torch.testing.assert_close(data.base_values[1:], expected, rtol=1e-5, atol=1e-5)

@@ -33,7 +33,7 @@ from safetensors.torch import load_file as load_torch_file
 from safetensors.torch import save_file as save_torch_file
 from torch import nn
 
-from sb3_latent.bfm.nn import project_to_sphere
+from sb3_latent.bfm.nn import ActorNetwork, ForwardNetwork, project_to_sphere
 from sb3_latent.version import __version__
 
 #: Bumped whenever the checkpoint layout changes incompatibly.
@@ -109,6 +109,8 @@ class BaseBFM(nn.Module, abc.ABC):
 
     kind: ClassVar[str]
     config_class: ClassVar[type]
+    #: The latent-conditioned policy network pi(s, z) (every model has one).
+    actor: ActorNetwork
 
     def __init__(self, obs_dim: int, action_dim: int, config: Any, domain: str | None = None, preset: str | None = None):
         super().__init__()
@@ -153,6 +155,32 @@ class BaseBFM(nn.Module, abc.ABC):
     @abc.abstractmethod
     def reward_weights(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         """w_r, the reward regressed on the features at their own scale, shape ``[z_dim]``."""
+
+    @property
+    @abc.abstractmethod
+    def successor_network(self) -> ForwardNetwork:
+        """The network behind :meth:`successor_features` (F for FB, psi for HILP and PSM)."""
+
+    # -- the state-only parts of pi_z and psi (cached per state by ReLA's replay buffer) ---
+    # With frozen weights, what pi_z(s) computes before z enters, and what psi(s, a, z) computes
+    # before a enters for a fixed z, are functions of s alone (paper architecture: separate
+    # (s, z) and (s, a) towers). ReLA evaluates both at the same replayed states at every
+    # update; storing them once per state removes about half of that work, same maths.
+    def act_observation_part(self, obs: TensorLike) -> torch.Tensor:
+        """The z-independent part of ``act(obs, z)``, ``[batch, k]``."""
+        return self.actor.observation_part(self._as_tensor(obs))
+
+    def act_from_observation_part(self, observation_part: torch.Tensor, z: TensorLike) -> torch.Tensor:
+        """``act(obs, z, deterministic=True)`` from ``act_observation_part(obs)``; ``z`` is ``[d]`` or ``[batch, d]``."""
+        return self.actor.forward_from_observation_part(observation_part, self._as_tensor(z))
+
+    def successor_latent_part(self, obs: TensorLike, z: TensorLike) -> torch.Tensor:
+        """The action-independent part of ``successor_features(obs, a, z)``, ``[heads, batch, k]``."""
+        return self.successor_network.latent_part(*self._obs_and_z(obs, z))
+
+    def successor_features_from_latent_part(self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike) -> torch.Tensor:
+        """``successor_features(obs, action, z)`` from ``successor_latent_part(obs, z)``."""
+        return self.successor_network.forward_from_latent_part(latent_part, self._as_tensor(obs), self._as_tensor(action)).mean(0)
 
     def infer_z(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         """Zero-shot latent z_r = project(w_r) (paper Section 2)."""
@@ -232,11 +260,25 @@ class BaseBFM(nn.Module, abc.ABC):
         return load_bfm(path, device=device, expected_kind=None if cls is BaseBFM else cls.kind)
 
 
+def _is_checkpoint_file(path: Path) -> bool:
+    """The files a checkpoint consists of; any other file in its folder belongs to the user."""
+    return path.name == CONFIG_FILE or path.suffix == ".safetensors"
+
+
 def _replace_dir(new: Path, path: Path) -> None:
-    """Move ``new`` to ``path``, keeping the old folder until the new one is in place."""
+    """Move ``new`` to ``path``, keeping the old folder until the new one is in place. What
+    the old folder holds besides checkpoint files (a README, notes) moves into the new one:
+    saving a model over a folder never deletes a user's files."""
     old = path.with_name(f".{path.name}.old")
     shutil.rmtree(old, ignore_errors=True)
     if path.exists():
+        for entry in path.iterdir():
+            if _is_checkpoint_file(entry) or (new / entry.name).exists():
+                continue
+            if entry.is_dir():
+                shutil.copytree(entry, new / entry.name)
+            else:
+                shutil.copy2(entry, new / entry.name)
         path.rename(old)
     new.rename(path)
     shutil.rmtree(old, ignore_errors=True)

@@ -113,6 +113,10 @@ class FBModel(BaseBFM):
         self.actor = ActorNetwork(obs_dim, action_dim, config.z_dim, config.hidden_dim, config.embedding_dim)
         self.register_buffer("backward_cov_inv", torch.eye(config.z_dim))
 
+    @property
+    def successor_network(self) -> ForwardNetwork:
+        return self.forward_net
+
     def act(self, obs: TensorLike, z: TensorLike, deterministic: bool = True) -> torch.Tensor:
         action = self.actor(*self._obs_and_z(obs, z))
         if deterministic:

@@ -109,6 +109,22 @@ class ForwardNetwork(nn.Module):
         sz = self.embed_sz(torch.cat([obs, z], dim=-1))
         return self.head(torch.cat([sa, sz], dim=-1))
 
+    def latent_part(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The part of the head's first pre-activation that does not depend on the action:
+        ``W_sz embed_sz(s, z) + b``, shape ``[num_heads, batch, hidden]``. With a frozen
+        network and a fixed z it is a function of s alone, which a replay buffer can store
+        once per state (ReLA's psi(s', ., z_r)); :meth:`forward_from_latent_part` finishes F."""
+        first = self.head[0]
+        sz = self.embed_sz(torch.cat([obs, project_to_sphere(z)], dim=-1))
+        return torch.baddbmm(first.bias, sz, first.weight[:, sz.shape[-1] :])
+
+    def forward_from_latent_part(self, latent_part: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``forward(obs, action, z)`` given ``latent_part(obs, z)`` (equal up to rounding):
+        only the action side and the rest of the head are evaluated."""
+        sa = self.embed_sa(torch.cat([obs, action], dim=-1))
+        hidden = F.relu(torch.baddbmm(latent_part, sa, self.head[0].weight[:, : sa.shape[-1]]))
+        return self.head[2](hidden)
+
 
 class ActorNetwork(nn.Module):
     """Latent-conditioned deterministic policy ``pi(s, z) in [-1, 1]^A`` (paper appendix, policy network)."""
@@ -123,6 +139,29 @@ class ActorNetwork(nn.Module):
         z = project_to_sphere(z)
         h = torch.cat([self.embed_s(obs), self.embed_sz(torch.cat([obs, z], dim=-1))], dim=-1)
         return torch.tanh(self.head(h))
+
+    def observation_part(self, obs: torch.Tensor) -> torch.Tensor:
+        """What of ``forward(obs, z)`` does not depend on z, shape ``[batch, 2 * hidden]``: the
+        observation's share of the z-tower's first pre-activation and of the head's first
+        pre-activation (through the s-tower). With frozen weights it is a function of s alone,
+        which a replay buffer can store once per state (ReLA's pi_z(s')); z then costs only the
+        rest of the z-tower and of the head (:meth:`forward_from_observation_part`)."""
+        sz_first, head_first = self.embed_sz[0], self.head[0]
+        sz_pre = F.linear(obs, sz_first.weight[:, : obs.shape[-1]], sz_first.bias)
+        s = self.embed_s(obs)
+        head_pre = F.linear(s, head_first.weight[:, : s.shape[-1]], head_first.bias)
+        return torch.cat([sz_pre, head_pre], dim=-1)
+
+    def forward_from_observation_part(self, observation_part: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """``forward(obs, z)`` given ``observation_part(obs)`` (equal up to rounding); ``z`` is
+        ``[d]`` (one latent for the batch) or ``[batch, d]``."""
+        sz_first, head_first = self.embed_sz[0], self.head[0]
+        sz_pre, head_pre = observation_part.chunk(2, dim=-1)
+        obs_dim = sz_first.in_features - z.shape[-1]
+        x = sz_pre + F.linear(project_to_sphere(z), sz_first.weight[:, obs_dim:])
+        sz = self.embed_sz[1:](x)
+        hidden = F.relu(head_pre + F.linear(sz, head_first.weight[:, head_first.in_features - sz.shape[-1] :]))
+        return torch.tanh(self.head[2](hidden))
 
 
 class FeatureNetwork(nn.Module):

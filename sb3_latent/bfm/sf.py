@@ -96,15 +96,20 @@ class SFModel(BaseBFM):
         self.sf_net = ForwardNetwork(obs_dim, action_dim, config.z_dim, config.hidden_dim, config.embedding_dim)
         self.actor = ActorNetwork(obs_dim, action_dim, config.z_dim, config.hidden_dim, config.embedding_dim)
 
+    @property
+    def successor_network(self) -> ForwardNetwork:
+        return self.sf_net
+
     def act(self, obs: TensorLike, z: TensorLike, deterministic: bool = True) -> torch.Tensor:
-        action = self.actor(self._as_tensor(obs), self._as_tensor(z))
+        action = self.actor(*self._obs_and_z(obs, z))
         if deterministic:
             return action
         noise = (torch.randn_like(action) * self.config.actor_noise).clamp(-self.config.actor_noise_clip, self.config.actor_noise_clip)
         return (action + noise).clamp(-1.0, 1.0)
 
     def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
-        return self.sf_net(self._as_tensor(obs), self._as_tensor(action), self._as_tensor(z)).mean(0)
+        obs, z = self._obs_and_z(obs, z)
+        return self.sf_net(obs, self._as_tensor(action), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
         return self.feature_net(self._as_tensor(obs))

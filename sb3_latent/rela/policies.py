@@ -71,6 +71,10 @@ class LatentActor(BasePolicy):
     def forward(self, obs: th.Tensor) -> th.Tensor:
         return _attached_bfm(self).act(obs.float(), self.z, deterministic=True)
 
+    def forward_from_observation_part(self, observation_part: th.Tensor) -> th.Tensor:
+        """``forward(obs)`` from the BFM's ``act_observation_part(obs)`` (stored by ReLA's buffer)."""
+        return _attached_bfm(self).act_from_observation_part(observation_part, self.z)
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self(observation)
 
@@ -269,9 +273,29 @@ class ResidualLatentPolicy(BasePolicy):
         else:
             self.actor.copy_from(self.bfm, z_init)
 
-    def base_q(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        """The frozen base critic psi(s, a, z_r)^T w_r (paper eq. (3)), shape ``[n, 1]``."""
-        return (self.bfm.successor_features(obs.float(), action, self.z_r) * self.w_r).sum(-1, keepdim=True)
+    def base_q(self, obs: th.Tensor, action: th.Tensor, successor_part: th.Tensor | None = None) -> th.Tensor:
+        """The frozen base critic psi(s, a, z_r)^T w_r (paper eq. (3)), shape ``[n, 1]``.
+
+        :param successor_part: the stored ``"successor"`` part of ``obs`` from
+            :meth:`next_state_parts`, if at hand (same value, less work).
+        """
+        if successor_part is None:
+            psi = self.bfm.successor_features(obs.float(), action, self.z_r)
+        else:
+            psi = self.bfm.successor_features_from_latent_part(successor_part.transpose(0, 1), obs.float(), action)
+        return (psi * self.w_r).sum(-1, keepdim=True)
+
+    def next_state_parts(self, obs: th.Tensor) -> dict[str, th.Tensor]:
+        """The parts of pi_z(s) and psi(s, ., z_r) that depend on s alone while the BFM is
+        frozen, rows first, for ReLA's buffer to store once per next state:
+        ``"actor"`` (with ``adapt="z"``: the weights are frozen, only z moves) and
+        ``"successor"`` (with the residual critic; ``[n, heads, k]``)."""
+        parts = {}
+        if isinstance(self.actor, LatentActor):
+            parts["actor"] = self.bfm.act_observation_part(obs.float())
+        if self.residual_critic:
+            parts["successor"] = self.bfm.successor_latent_part(obs.float(), self.z_r).transpose(0, 1)
+        return parts
 
     # -- SB3 policy API ------------------------------------------------------------------
     def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:

@@ -258,7 +258,9 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     - critic: TD on Q(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a) (eq. (3), the psi term
       frozen) towards y = r + gamma (psi(s', pi_z(s'), z_r)^T w_r + min_k Q'_res_k(s', pi_z(s') + eps)),
-      eps TD3's clipped target noise; psi(s, a, z_r)^T w_r comes cached from the replay buffer;
+      eps TD3's clipped target noise; psi(s, a, z_r)^T w_r comes cached from the replay buffer,
+      and so do the state-only parts of pi_z(s') and psi(s', ., z_r) (see
+      :mod:`sb3_latent.rela.buffers`);
     - every ``policy_delay`` updates, the actor step: gradient ascent on z only (eq. (4)) of
       E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))], all BFM weights frozen, then z is
       projected back onto the sqrt(d) sphere; Polyak update of the residual targets. The
@@ -300,8 +302,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         ``NormalActionNoise(np.zeros(a), 0.2 * np.ones(a))`` (None: none).
     :param replay_buffer_class: SB3 replay buffer class; default
         :class:`~sb3_latent.rela.buffers.BaseValueReplayBuffer`, which stores the frozen base
-        value psi(s, a, z_r)^T w_r of each transition once (any other class: it is
-        recomputed at every update, same maths).
+        value psi(s, a, z_r)^T w_r of each transition and the state-only parts of pi_z(s')
+        and psi(s', ., z_r) once (any other class: they are recomputed at every update, same
+        maths).
     :param replay_buffer_kwargs: its keyword arguments.
     :param optimize_memory_usage: SB3's memory-efficient replay buffer.
     :param policy_delay: updates per actor step (actor update frequency; paper sweep 1, 4).
@@ -398,28 +401,33 @@ class ReLA(BFMAdaptationMixin, TD3):
     def _init_policy(self, bfm: BaseBFM, z_r: th.Tensor, w_r: th.Tensor, z_init: th.Tensor) -> None:
         self.policy.set_bfm(bfm)
         self.policy.init_adaptation(z_r, w_r, z_init)
-        self._attach_base_values()
+        self._attach_replay_cache()
 
     def _attach_policy(self, bfm: BaseBFM) -> None:
         self.policy.set_bfm(bfm)
-        self._attach_base_values()
+        self._attach_replay_cache()
 
-    def _use_cached_base_values(self) -> bool:
+    def _use_replay_cache(self) -> bool:
         # With VecNormalize the critic sees normalised observations: the base value is then
         # computed at every update on those, as SB3 samples them.
-        return self.policy.residual_critic and self._vec_normalize_env is None
+        return self._vec_normalize_env is None
 
-    def _attach_base_values(self) -> None:
-        """Let a :class:`BaseValueReplayBuffer` cache psi(s, a, z_r)^T w_r of its transitions."""
+    def _attach_replay_cache(self) -> None:
+        """Let a :class:`BaseValueReplayBuffer` cache psi(s, a, z_r)^T w_r of its transitions
+        and the state-only parts of pi_z(s') and psi(s', ., z_r)."""
         buffer = getattr(self, "replay_buffer", None)
         if isinstance(buffer, BaseValueReplayBuffer):
-            buffer.set_base_value_fn(self.policy.base_q if self._use_cached_base_values() else None)
+            cached = self._use_replay_cache()
+            buffer.set_cache_fns(
+                self.policy.base_q if cached and self.policy.residual_critic else None,
+                self.policy.next_state_parts if cached else None,
+            )
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``; the cached base values are recomputed with this model's
         BFM, z_r and w_r."""
         super().load_replay_buffer(path, truncate_last_traj)
-        self._attach_base_values()
+        self._attach_replay_cache()
 
     def _optimizer_step(self, name: str, optimizer: th.optim.Optimizer, loss: th.Tensor) -> bool:
         """Backward and step, unless the loss or a gradient is NaN/inf: then count it, drop the
@@ -447,7 +455,9 @@ class ReLA(BFMAdaptationMixin, TD3):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
             # psi(s, a, z_r)^T w_r of the stored transitions, cached by BaseValueReplayBuffer.
-            base_q = getattr(data, "base_values", None) if self._use_cached_base_values() else None
+            base_q = getattr(data, "base_values", None)
+            # The state-only parts of pi_z(s') and psi(s', ., z_r), cached by the same buffer.
+            parts = getattr(data, "next_state_parts", None) or {}
 
             delayed_step = self._n_updates % self.policy_delay == 0
             actor_step = delayed_step and self._n_updates > self.critic_warmup_steps
@@ -455,8 +465,11 @@ class ReLA(BFMAdaptationMixin, TD3):
             # on actor steps, the actor loss over the batch's next states s' (visited states,
             # like s): one actor and one psi forward per update instead of two each.
             with th.set_grad_enabled(actor_step):
-                next_actions = self.actor(data.next_observations)
-                next_base = policy.base_q(data.next_observations, next_actions) if residual else None
+                if "actor" in parts:
+                    next_actions = self.actor.forward_from_observation_part(parts["actor"])
+                else:
+                    next_actions = self.actor(data.next_observations)
+                next_base = policy.base_q(data.next_observations, next_actions, parts.get("successor")) if residual else None
             with th.no_grad():
                 if residual and base_q is None:
                     base_q = policy.base_q(data.observations, data.actions)
