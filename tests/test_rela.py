@@ -367,3 +367,17 @@ def test_replay_cache_fills_when_a_sample_draws_a_new_row(bfm):
     with torch.no_grad():
         expected = model.policy.base_q(torch.as_tensor(obs), torch.zeros(1, 2))
     torch.testing.assert_close(data.base_values[1:], expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("buffer_size", [64, 100_000])  # wrapped around, and far from full
+def test_next_state_parts_stay_right_as_the_cache_grows_and_wraps(bfm, buffer_size):
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), buffer_size=buffer_size, **FAST)
+    model.learn(150)
+    buffer = model.replay_buffer
+    buffer.update_cache()
+    size = buffer.size()
+    actor_part = buffer.next_state_parts["actor"]
+    assert len(actor_part) == min(buffer_size, 1024)  # memory follows the stored rows
+    with torch.no_grad():
+        expected = bfm.act_observation_part(torch.as_tensor(buffer.next_observations[:size, 0]))
+    torch.testing.assert_close(torch.as_tensor(actor_part[:size, 0]), expected)

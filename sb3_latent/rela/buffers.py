@@ -57,8 +57,8 @@ class BaseValueReplayBuffer(ReplayBuffer):
     one task's z_r / w_r is never read with another's values.
 
     Memory: the next-state parts take ``(2 + heads) * hidden`` floats per transition (4 KB at
-    the cpu preset, 16 KB at the paper's width 1024); like SB3's own arrays they are
-    allocated for ``buffer_size`` rows but only the rows written are touched. With
+    the cpu preset, 16 KB at the paper's width 1024), in arrays that grow with the
+    transitions stored (up to ``buffer_size`` rows). With
     ``optimize_memory_usage`` (next states not stored) or ``cache_next_state_parts=False``
     they are not cached and are recomputed at every update (same maths).
 
@@ -109,10 +109,21 @@ class BaseValueReplayBuffer(ReplayBuffer):
                 self.base_values[chunk] = values.reshape(len(chunk), self.n_envs).cpu().numpy()
             if self._next_state_parts_fn is not None:
                 for name, part in self._next_state_parts_fn(self._flat(self.next_observations, chunk)).items():
-                    if name not in self.next_state_parts:
-                        self.next_state_parts[name] = np.zeros((self.buffer_size, self.n_envs, *part.shape[1:]), dtype=np.float32)
-                    self.next_state_parts[name][chunk] = part.reshape(len(chunk), self.n_envs, *part.shape[1:]).cpu().numpy()
+                    part = part.reshape(len(chunk), self.n_envs, *part.shape[1:]).cpu().numpy()
+                    self._part_array(name, part, int(chunk.max()) + 1)[chunk] = part
         self._n_pending = 0
+
+    def _part_array(self, name: str, part: np.ndarray, rows: int) -> np.ndarray:
+        """The stored array of part ``name``, grown (by doubling, up to ``buffer_size``) to hold
+        at least ``rows`` rows: its memory follows the transitions stored, not the buffer size."""
+        array = self.next_state_parts.get(name)
+        if array is None or len(array) < rows:
+            capacity = min(self.buffer_size, max(rows, 1024, 2 * (0 if array is None else len(array))))
+            grown = np.zeros((capacity, *part.shape[1:]), dtype=np.float32)
+            if array is not None:
+                grown[: len(array)] = array
+            self.next_state_parts[name] = array = grown
+        return array
 
     def _any_pending(self, rows: np.ndarray) -> bool:
         """Whether any of ``rows`` was added since the cache was last filled."""

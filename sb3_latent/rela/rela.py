@@ -305,7 +305,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         value psi(s, a, z_r)^T w_r of each transition and the state-only parts of pi_z(s')
         and psi(s', ., z_r) once (any other class: they are recomputed at every update, same
         maths).
-    :param replay_buffer_kwargs: its keyword arguments.
+    :param replay_buffer_kwargs: its keyword arguments (the default buffer's
+        ``cache_next_state_parts=False`` trades the cache's memory, 4 KB per transition at the
+        cpu preset, for recomputing those parts at every update).
     :param optimize_memory_usage: SB3's memory-efficient replay buffer.
     :param policy_delay: updates per actor step (actor update frequency; paper sweep 1, 4).
     :param target_policy_noise: std of TD3's target smoothing noise on pi_z(s').
