@@ -209,6 +209,25 @@ def test_saving_over_a_folder_keeps_the_users_files_but_no_stale_checkpoint_file
     load_bfm(checkpoint)
 
 
+def test_a_failed_swap_puts_the_old_folder_back(checkpoint, monkeypatch):
+    (checkpoint / "README.md").write_text("notes")
+    real_rename = bfm_base.Path.rename
+
+    def rename(self, target):
+        if self.name.startswith(".ckpt.") and not self.name.endswith(".old"):
+            raise OSError("rename failed")  # the new folder cannot take the old one's place
+        return real_rename(self, target)
+
+    monkeypatch.setattr(bfm_base.Path, "rename", rename)
+    with pytest.raises(OSError, match="rename failed"):
+        make_model(seed=1).save(checkpoint)
+    monkeypatch.undo()
+    assert (checkpoint / "README.md").read_text() == "notes"
+    load_bfm(checkpoint)
+    make_model(seed=1).save(checkpoint)  # and the next save keeps them
+    assert (checkpoint / "README.md").read_text() == "notes"
+
+
 def test_not_a_folder_is_named(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint folder"):
         load_bfm(tmp_path / "missing")

@@ -381,3 +381,33 @@ def test_next_state_parts_stay_right_as_the_cache_grows_and_wraps(bfm, buffer_si
     with torch.no_grad():
         expected = bfm.act_observation_part(torch.as_tensor(buffer.next_observations[:size, 0]))
     torch.testing.assert_close(torch.as_tensor(actor_part[:size, 0]), expected)
+
+
+def test_set_env_with_vec_normalize_turns_the_replay_cache_off(bfm):
+    """The cache holds values of raw observations: once the critic sees VecNormalize's
+    normalised ones, every value must be recomputed from the sampled batch."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **FAST)
+    model.learn(40)
+    assert model.replay_buffer.sample(4).next_state_parts is not None
+    model.set_env(VecNormalize(DummyVecEnv([lambda: gym.make(ENV_ID)])))
+    model.learn(20, reset_num_timesteps=False)
+    data = model.replay_buffer.sample(4, env=model.get_vec_normalize_env())
+    assert data.base_values is None and data.next_state_parts is None
+
+
+def test_a_replay_buffer_pickled_before_the_next_state_cache_still_loads(bfm, tmp_path):
+    import pickle
+
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **FAST)
+    model.learn(40)
+    state = model.replay_buffer.__getstate__()
+    for field in ("cache_next_state_parts", "next_state_parts", "_next_state_parts_fn"):
+        del state[field]  # what an older buffer held
+    old = object.__new__(type(model.replay_buffer))
+    old.__dict__.update(state)
+    with open(tmp_path / "buffer.pkl", "wb") as f:
+        pickle.dump(old, f)
+    model.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert set(model.replay_buffer.sample(4).next_state_parts) == {"actor", "successor"}

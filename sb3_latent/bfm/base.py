@@ -266,9 +266,10 @@ def _is_checkpoint_file(path: Path) -> bool:
 
 
 def _replace_dir(new: Path, path: Path) -> None:
-    """Move ``new`` to ``path``, keeping the old folder until the new one is in place. What
-    the old folder holds besides checkpoint files (a README, notes) moves into the new one:
-    saving a model over a folder never deletes a user's files."""
+    """Move ``new`` to ``path``, keeping the old folder until the new one is in place (and
+    putting it back if that fails). What the old folder holds besides checkpoint files (a
+    README, notes) is copied into the new one: saving a model over a folder never deletes a
+    user's files."""
     old = path.with_name(f".{path.name}.old")
     shutil.rmtree(old, ignore_errors=True)
     if path.exists():
@@ -276,11 +277,16 @@ def _replace_dir(new: Path, path: Path) -> None:
             if _is_checkpoint_file(entry) or (new / entry.name).exists():
                 continue
             if entry.is_dir():
-                shutil.copytree(entry, new / entry.name)
+                shutil.copytree(entry, new / entry.name, symlinks=True)
             else:
-                shutil.copy2(entry, new / entry.name)
+                shutil.copy2(entry, new / entry.name, follow_symlinks=False)
         path.rename(old)
-    new.rename(path)
+    try:
+        new.rename(path)
+    except OSError:
+        if old.exists():
+            old.rename(path)
+        raise
     shutil.rmtree(old, ignore_errors=True)
 
 

@@ -158,6 +158,13 @@ class BaseValueReplayBuffer(ReplayBuffer):
             *tuple(map(self.to_torch, data)), base_values=base_values, next_state_parts=next_state_parts
         )
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # Buffers saved before the next-state cache existed lack its fields.
+        state.setdefault("cache_next_state_parts", not state.get("optimize_memory_usage", False))
+        state.setdefault("next_state_parts", {})
+        state.setdefault("_next_state_parts_fn", None)
+        self.__dict__.update(state)
+
     def __getstate__(self) -> dict[str, Any]:
         # The functions are bound methods of the policy (and its BFM): never pickle them. The
         # cached parts are recomputed on load, so they are not saved either.

@@ -425,6 +425,12 @@ class ReLA(BFMAdaptationMixin, TD3):
                 self.policy.next_state_parts if cached else None,
             )
 
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """Accepts a BFMLatentEnv too (its task env is used). A new env may add or drop a
+        VecNormalize, which decides whether the replay cache may be used: it is re-attached."""
+        super().set_env(env, force_reset)
+        self._attach_replay_cache()
+
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``; the cached base values are recomputed with this model's
         BFM, z_r and w_r."""
