@@ -3,8 +3,7 @@
 # LoLA: 7 tasks x 3 seeds x 20 episodes. ReLA: 7 x 3 x 5 episodes. TD3(I): 7 x 3 x 3 episodes.
 # ReLA with a critic warm-up and ReLA with a trust region on z (the two early-drop remedies):
 # 3 tasks x 3 seeds x 5 episodes each. WSRL: 7 tasks x 3 seeds x 3 episodes. ReLA and the
-# TD3s train at ~70-80 and ~15-20 env steps/s here (benchmarks/results/fps.md), which sets their
-# budgets; bf16 matmuls (--matmul-precision medium) speed up the TD3s' 2x1024 critics.
+# TD3s train at ~80 and ~25 env steps/s here (bf16 matmuls), which sets their budgets.
 # About 80 min in all on 2 cores.
 # Another BFM: BFM=<checkpoint or shipped name> OUT=<folder> bash benchmarks/first_results.sh
 # (e.g. the previous model's grid in benchmarks/results/adaptation_cpu_previous_model/).
