@@ -410,8 +410,8 @@ class ReLA(BFMAdaptationMixin, TD3):
         self._attach_replay_cache()
 
     def _use_replay_cache(self) -> bool:
-        # With VecNormalize the critic sees normalised observations: the base value is then
-        # computed at every update on those, as SB3 samples them.
+        # With VecNormalize the critic sees normalised observations: the base value and the
+        # next-state parts are then computed at every update on those, as SB3 samples them.
         return self._vec_normalize_env is None
 
     def _attach_replay_cache(self) -> None:
@@ -426,8 +426,8 @@ class ReLA(BFMAdaptationMixin, TD3):
             )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        """Accepts a BFMLatentEnv too (its task env is used). A new env may add or drop a
-        VecNormalize, which decides whether the replay cache may be used: it is re-attached."""
+        """The mixin's ``set_env``, then the replay cache is re-attached: a new env may add or
+        drop a VecNormalize, which decides whether the cache may be used."""
         super().set_env(env, force_reset)
         self._attach_replay_cache()
 
