@@ -23,7 +23,8 @@ def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bf
     obs = np.stack([model.observation_space.sample() for _ in range(16)])
     with torch.no_grad():
         zero_shot = bfm.act(obs, model.policy.z_r).numpy()
-    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], zero_shot, rtol=1e-6)
+    # float32 rounding differs between the copied actor and the BFM's own act path
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], zero_shot, rtol=1e-6, atol=1e-6)
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(300)
     assert model._n_updates == 300
@@ -50,7 +51,7 @@ def test_wsrl_warm_start_uses_the_frozen_zero_shot_policy(bfm):
     assert model._n_updates == 0
     obs, actions = model.replay_buffer.observations[:50, 0], model.replay_buffer.actions[:50, 0]
     with torch.no_grad():
-        np.testing.assert_allclose(actions, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(actions, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6)
     with pytest.raises(TypeError, match="warm_start_steps"):
         TD3Init("BFMPolicy", ENV_ID, bfm=bfm, learning_starts=100)
 

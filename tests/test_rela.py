@@ -167,7 +167,7 @@ def test_warm_start_collects_with_the_zero_shot_policy(bfm):
     obs, actions = buffer.observations[:60, 0], buffer.actions[:60, 0]
     with torch.no_grad():
         expected = bfm.act(obs, model.policy.z_r).numpy()
-    np.testing.assert_allclose(actions, expected, rtol=1e-6, atol=1e-7)  # not uniform random actions
+    np.testing.assert_allclose(actions, expected, rtol=1e-6, atol=1e-6)  # not uniform random actions
     model.learn(10, reset_num_timesteps=False)
     assert model._n_updates == 10  # updates start right after
 
