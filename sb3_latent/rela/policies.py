@@ -29,6 +29,15 @@ SCRATCH_CRITIC_ARCH = [1024, 1024]
 ADAPT_MODES = ("z", "actor")
 
 
+def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Adam's fused kernel unless other arguments are given, as the BFM trainers use: the same
+    update as SB3's default per-tensor loop, in one kernel per parameter group (measured side
+    by side in ``benchmarks/fps.py``)."""
+    if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
+        return {"fused": True}
+    return optimizer_kwargs
+
+
 def _attach_bfm(module: nn.Module, bfm: BaseBFM) -> None:
     """Keep a reference to ``bfm`` on ``module`` without registering it as a submodule."""
     object.__setattr__(module, "_bfm", bfm)
@@ -162,7 +171,8 @@ class ResidualLatentPolicy(BasePolicy):
     :param n_critics: number of critic heads (TD3: 2).
     :param activation_fn: activation of the critic MLPs.
     :param optimizer_class: optimiser of the actor and the critic.
-    :param optimizer_kwargs: extra optimiser arguments (besides the learning rate).
+    :param optimizer_kwargs: extra optimiser arguments (besides the learning rate); default
+        ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
     """
 
     actor: LatentActor | BFMActor
@@ -188,7 +198,11 @@ class ResidualLatentPolicy(BasePolicy):
         if adapt not in ADAPT_MODES:
             raise ValueError(f"adapt={adapt!r}: expected one of {ADAPT_MODES}")
         super().__init__(
-            observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs, squash_output=True
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=default_optimizer_kwargs(optimizer_class, optimizer_kwargs),
+            squash_output=True,
         )
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
         self.adapt = adapt
@@ -320,7 +334,8 @@ class ZeroShotTD3Policy(TD3Policy):
     :param actor_embedding_dim: embedding width of the BFM actor.
     :param net_arch: the critic's hidden layers (default 2x1024, paper appendix); the
         actor's architecture is the BFM's.
-    :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`.
+    :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`;
+        ``optimizer_kwargs`` defaults to ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
     """
 
     actor: BFMActor
@@ -338,6 +353,8 @@ class ZeroShotTD3Policy(TD3Policy):
         **kwargs: Any,
     ) -> None:
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
+        optimizer_class = kwargs.setdefault("optimizer_class", th.optim.Adam)
+        kwargs["optimizer_kwargs"] = default_optimizer_kwargs(optimizer_class, kwargs.get("optimizer_kwargs"))
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs)
         self.register_buffer("z_r", th.zeros(z_dim))
 
