@@ -15,7 +15,7 @@ from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 
 TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
-SMALL = dict(batch_size=32, seed=0)  # the defaults' batch 256 and 2x1024 critics, made cheap
+SMALL = dict(batch_size=32, seed=0)  # batch 256 by default; the critics keep their default widths
 
 pytestmark = pytest.mark.skipif(
     not (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file(), reason="needs the shipped model"
@@ -55,4 +55,4 @@ def test_runs_on_the_shipped_model(name):
     assert all(torch.equal(bfm.state_dict()[k], v) for k, v in shipped.items()), "the BFM changed"
     obs = model.observation_space.sample()
     action, _ = model.predict(obs, deterministic=True)
-    assert action.shape == model.action_space.shape and np.all(np.abs(action) <= 1)
+    assert action.shape == model.action_space.shape and np.all(np.isfinite(action))

@@ -1,9 +1,10 @@
 """Every algorithm saves and loads on the shipped pointmass model (SB3's test_save_load.py):
 the loaded model predicts what the saved one did, its zip holds none of the frozen BFM's
-weights, and training resumes after the load."""
+weights, and training resumes after the load. The policy alone round-trips too."""
 
 from __future__ import annotations
 
+import json
 import zipfile
 
 import gymnasium as gym
@@ -11,14 +12,24 @@ import numpy as np
 import pytest
 import torch
 
+from sb3_latent import ReLA, TD3Init
 from sb3_latent.bfm import load_pretrained
-from test_run import ALGOS, LATENT, TASK
+from test_run import ALGOS, LATENT, SMALL, TASK, pytestmark  # noqa: F401  (the shipped-model skip)
+
+#: Algorithms that train a copy of the BFM actor, theirs to save.
+ACTOR_COPIES = ("rela-a", "td3-i", "wsrl", "wsrl-r")
+#: Algorithms whose policy is sb3_latent's (Adam fused by default); LoLA and TD3-z use SB3's.
+FUSED = ("rela", "rela-a", "td3-i", "wsrl", "wsrl-r")
 
 
-def zipped_tensors(path) -> list[torch.Tensor]:
+def zipped_tensors(archive: zipfile.ZipFile) -> list[torch.Tensor]:
     """The tensors of the policy's state dict inside an SB3 zip."""
-    with zipfile.ZipFile(path) as archive, archive.open("policy.pth") as f:
+    with archive.open("policy.pth") as f:
         return list(torch.load(f, weights_only=True).values())
+
+
+def fused(model) -> list[bool | None]:
+    return [model.actor.optimizer.param_groups[0]["fused"], model.critic.optimizer.param_groups[0]["fused"]]
 
 
 @pytest.mark.parametrize("name", list(ALGOS))
@@ -32,12 +43,38 @@ def test_save_load_on_the_shipped_model(name, tmp_path):
 
     loaded = type(model).load(tmp_path / "model.zip", env=gym.make(LATENT if name in ("lola", "td3-z") else TASK))
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], action)
+    if name in FUSED:
+        assert fused(model) == fused(loaded) == [True, True]
 
-    # Only what adaptation learns is saved: no tensor of the zip is one of F's or B's (the
-    # actor copy that TD3 (I) and ReLA-a train is theirs to save).
-    frozen = {k: v for k, v in load_pretrained("pointmass_maze_fb").state_dict().items() if not k.startswith("actor.")}
-    for saved in zipped_tensors(tmp_path / "model.zip"):
-        assert not any(saved.shape == v.shape and torch.equal(saved, v) for v in frozen.values())
+    # Only what adaptation learns is saved: the BFM is neither pickled into the zip's data
+    # nor copied into the policy's weights (apart from the actor copy some algorithms train).
+    frozen = load_pretrained("pointmass_maze_fb").state_dict()
+    if name in ACTOR_COPIES:
+        frozen = {k: v for k, v in frozen.items() if not k.startswith("actor.")}
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        data = archive.read("data")
+        assert "bfm" not in json.loads(data) and len(data) < 100_000
+        for saved in zipped_tensors(archive):
+            assert not any(saved.shape == v.shape and torch.equal(saved, v) for v in frozen.values())
 
-    loaded.learn(32, reset_num_timesteps=False)
-    assert loaded.num_timesteps == steps + 32 or name == "lola"  # LoLA learns in whole updates
+    updates = loaded._n_updates
+    loaded.learn(32, reset_num_timesteps=False)  # LoLA learns in whole updates of 2,500 steps
+    assert loaded.num_timesteps >= steps + 32 and loaded._n_updates > updates
+
+
+@pytest.mark.parametrize("cls", [ReLA, TD3Init])
+def test_sb3_per_tensor_adam_on_request(cls):
+    model = cls("BFMPolicy", TASK, policy_kwargs={"optimizer_kwargs": {}}, **SMALL)
+    assert fused(model) == [None, None]
+
+
+@pytest.mark.parametrize("name", ["lola", "rela", "td3-i"])
+def test_the_policy_alone_round_trips(name, tmp_path):
+    model = ALGOS[name][0]()
+    model.learn(ALGOS[name][1])
+    model.policy.save(tmp_path / "policy.pth")
+    policy = type(model.policy).load(tmp_path / "policy.pth")
+    if hasattr(policy, "set_bfm"):
+        policy.set_bfm(model.bfm)
+    obs = np.stack([model.observation_space.sample() for _ in range(8)])
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])

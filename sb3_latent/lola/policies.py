@@ -30,6 +30,8 @@ class LatentGaussianPolicy(BasePolicy):
     :param learn_std: whether log sigma is trained alongside mu (paper appendix) or fixed (Section 3.2).
     :param optimizer_class: the optimizer of mu (and log sigma), e.g. ``th.optim.Adam`` or ``th.optim.SGD``.
     :param optimizer_kwargs: extra optimizer arguments.
+    :param normalize_images: SB3's flag, kept so that :meth:`save` / :meth:`load` of the policy
+        alone round-trip (the observations here are never images).
     """
 
     def __init__(
@@ -41,8 +43,11 @@ class LatentGaussianPolicy(BasePolicy):
         learn_std: bool = False,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
     ) -> None:
-        super().__init__(observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs)
+        super().__init__(
+            observation_space, action_space, optimizer_class=optimizer_class, optimizer_kwargs=optimizer_kwargs, normalize_images=normalize_images
+        )
         if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"LatentGaussianPolicy needs a 1-d Box action space (a latent env's), got {action_space}")
         self.log_std_init = log_std_init

@@ -173,6 +173,8 @@ class ResidualLatentPolicy(BasePolicy):
     :param optimizer_class: optimiser of the actor and the critic.
     :param optimizer_kwargs: extra optimiser arguments (besides the learning rate); default
         ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
+    :param normalize_images: SB3's flag, kept so that :meth:`save` / :meth:`load` of the policy
+        alone round-trip (the observations here are never images).
     """
 
     actor: LatentActor | BFMActor
@@ -194,6 +196,7 @@ class ResidualLatentPolicy(BasePolicy):
         activation_fn: type[nn.Module] = nn.ReLU,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
     ) -> None:
         if adapt not in ADAPT_MODES:
             raise ValueError(f"adapt={adapt!r}: expected one of {ADAPT_MODES}")
@@ -202,6 +205,7 @@ class ResidualLatentPolicy(BasePolicy):
             action_space,
             optimizer_class=optimizer_class,
             optimizer_kwargs=default_optimizer_kwargs(optimizer_class, optimizer_kwargs),
+            normalize_images=normalize_images,
             squash_output=True,
         )
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
