@@ -111,7 +111,10 @@ def build_model(spec: RunSpec):
     latent = spec.algo in LATENT_ACTION_ALGOS
     params = zoo_hyperparams(spec.algo, latent_env_id(*parse_env_id(spec.task)) if latent else spec.task)
     params.pop("n_timesteps", None)
-    params.update(dict(spec.overrides))
+    for key, value in spec.overrides:
+        # A dotted key sets one entry of a dict-valued hyperparameter: policy_kwargs.log_std_init.
+        outer, _, inner = key.partition(".")
+        params[outer] = {**(params.get(outer) or {}), inner: value} if inner else value
     noise_type, noise_std = params.pop("noise_type", None), params.pop("noise_std", 0.0)
     if noise_type == "normal":
         n_actions = (env if latent else env.task_env).action_space.shape[0]
@@ -480,7 +483,8 @@ def build_specs(args: argparse.Namespace) -> list[RunSpec]:
 
 def parse_sweep(items: list[str]) -> list[tuple[tuple[str, Any], ...]]:
     """``--set`` items ``KEY=V1[,V2...]`` (values parsed as YAML) -> the grid of their
-    combinations, one tuple of ``(key, value)`` overrides per point (``[()]`` without items)."""
+    combinations, one tuple of ``(key, value)`` overrides per point (``[()]`` without items).
+    ``KEY.SUBKEY=...`` sweeps one entry of a dict-valued hyperparameter (``policy_kwargs.log_std_init=-2.3,-0.69``)."""
     import itertools
 
     import yaml
@@ -490,7 +494,10 @@ def parse_sweep(items: list[str]) -> list[tuple[tuple[str, Any], ...]]:
         key, sep, values = item.partition("=")
         if not sep or not key or not values:
             raise SystemExit(f"--set {item!r}: expected KEY=VALUE or KEY=V1,V2,...")
-        axes.append([(key, yaml.safe_load(value)) for value in values.split(",")])
+        axis = [(key, yaml.safe_load(value)) for value in values.split(",")]
+        if any(isinstance(value, (dict, list)) for _, value in axis):
+            raise SystemExit(f"--set {item!r}: values must be scalars; set one entry of a dict with KEY.SUBKEY=VALUE")
+        axes.append(axis)
     return [tuple(point) for point in itertools.product(*axes)]
 
 

@@ -77,6 +77,20 @@ def test_set_sweeps_the_grid_of_its_axes():
         adaptation.parse_sweep(["learning_rate"])
 
 
+def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
+    import math
+
+    adaptation = load_script()
+    points = adaptation.parse_sweep(["policy_kwargs.log_std_init=-2.3,-0.69"])
+    assert points == [(("policy_kwargs.log_std_init", -2.3),), (("policy_kwargs.log_std_init", -0.69),)]
+    spec = adaptation.RunSpec("pointmass_maze_fb", "sb3_latent/pointmass_maze-square-v0", "lola", 0, 1, 1, 1, overrides=points[0])
+    model, _ = adaptation.build_model(spec)
+    assert math.isclose(model.policy.log_std_init, -2.3)
+    assert model.policy.log_std.detach().exp().allclose(model.policy.log_std.new_tensor(math.exp(-2.3)))
+    with pytest.raises(SystemExit, match="KEY.SUBKEY"):
+        adaptation.parse_sweep(["policy_kwargs={log_std_init: -2.3}"])
+
+
 def test_variants_on_part_of_the_grid_are_reported_apart():
     adaptation = load_script()
     rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]
@@ -113,3 +127,31 @@ def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeyp
         budget = row["episodes"] * adaptation.EPISODE_STEPS
         assert budget <= row["env_steps"] < budget + BlockStepper.block
     assert rows[-1]["env_steps"] == 20_000
+
+
+def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rank_sweep", SCRIPT.with_name("rank_sweep.py"))
+    rank_sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rank_sweep)
+    fields = ["bfm", "task", "algo", "seed", "episodes", "return_mean", "zero_shot"]
+    rows = [
+        # lr 0.05 gains +10 on a and +10 on b; lr 0.15 gains +50 on a but loses 40 on b; its
+        # episode-0 rows must not count.
+        ("m", "x-a-v0", "lola[learning_rate=0.05]", 0, 10, 110, 100),
+        ("m", "x-b-v0", "lola[learning_rate=0.05]", 0, 10, 60, 50),
+        ("m", "x-a-v0", "lola[learning_rate=0.15]", 0, 0, 100, 100),
+        ("m", "x-a-v0", "lola[learning_rate=0.15]", 0, 10, 150, 100),
+        ("m", "x-b-v0", "lola[learning_rate=0.15]", 0, 10, 10, 50),
+    ]
+    path = tmp_path / "runs.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(fields)
+        writer.writerows(rows)
+    table = rank_sweep.rank_table(path).splitlines()
+    assert table[0] == "zero-shot: a 100.0, b 50.0"
+    assert table[4] == "| 1 | 0.05 | +10.0 | 110 | 60 |"
+    assert table[5] == "| 2 | 0.15 | +5.0 | 150 | 10 |"
+    assert rank_sweep.parse_label("td3_init") == ("td3_init", {})
