@@ -4,13 +4,16 @@ Env steps per second of LoLA, ReLA and TD3(I), next to raw env stepping, on one 
 Usage::
 
     python benchmarks/fps.py [--env sb3_latent/pointmass_maze-reach_top_left-v0] [--bfm CHECKPOINT]
-                             [--steps lola=60000 rela=1500 ...] [--threads 1] [--out benchmarks/results/fps.md]
+                             [--steps lola=60000 rela=1500 ...] [--threads 1] [--windows 3]
+                             [--out benchmarks/results/fps.md]
 
 The BFM is ``--bfm``, else the shipped ``sb3_latent/pretrained/pointmass_maze_fb/`` if present,
 else an untrained ``FBModel(4, 2, FBConfig())`` (the cpu preset) with an inference buffer from
 a few hold-explorer rollouts: speed does not depend on the weights. Each row runs a fixed number
 of env steps after a short untimed warm-up (the first LoLA update, the first ReLA/TD3 updates),
-so the rates are steady-state ones. Targets are those of issue 4.
+so the rates are steady-state ones. The steps of a row are timed in ``--windows`` consecutive
+windows and the row reports the median window's rate: on a shared machine one slow spell of
+another process then moves a row less. Targets are those of issue 4.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import platform
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -81,46 +85,63 @@ def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
     return bfm, "untrained `FBModel(4, 2, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer"
 
 
-def raw_single(env_id: str, steps: int, warmup: int) -> float:
+def median_rate(run_window: Callable[[int], int], steps: int, windows: int) -> tuple[float, int]:
+    """(median env steps/s over ``windows`` timed windows, env steps timed in all):
+    ``run_window(n)`` takes about ``n`` env steps and returns how many it took."""
+    rates, done = [], 0
+    for _ in range(windows):
+        start = time.perf_counter()
+        n = run_window(max(1, steps // windows))
+        rates.append(n / (time.perf_counter() - start))
+        done += n
+    return float(np.median(rates)), done
+
+
+def raw_single(env_id: str, steps: int, warmup: int, windows: int) -> tuple[float, int]:
     """Env steps/s of one env (``gym.make``, wrappers included) under uniform random actions."""
     env = gym.make(env_id)
     env.reset(seed=0)
-    actions = np.random.default_rng(0).uniform(-1, 1, (warmup + steps, *env.action_space.shape)).astype(np.float32)
-    start = 0.0
-    for i, action in enumerate(actions):
-        if i == warmup:
-            start = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            env.reset()
-    return steps / (time.perf_counter() - start)
+    rng = np.random.default_rng(0)
+
+    def run(n: int) -> int:
+        for action in rng.uniform(-1, 1, (n, *env.action_space.shape)).astype(np.float32):
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        return n
+
+    run(warmup)
+    return median_rate(run, steps, windows)
 
 
-def raw_batched(env_id: str, steps: int, warmup: int, num_envs: int = 10) -> float:
+def raw_batched(env_id: str, steps: int, warmup: int, windows: int, num_envs: int = 10) -> tuple[float, int]:
     """Env steps/s (all copies) of ``gymnasium.make_vec(env_id, num_envs)`` under random actions."""
     envs = gym.make_vec(env_id, num_envs=num_envs)
     envs.reset(seed=0)
-    batches, warm = max(1, steps // num_envs), max(1, warmup // num_envs)
-    actions = np.random.default_rng(0).uniform(-1, 1, (warm + batches, *envs.action_space.shape)).astype(np.float32)
-    start = 0.0
-    for i, action in enumerate(actions):
-        if i == warm:
-            start = time.perf_counter()
-        envs.step(action)
-    rate = batches * num_envs / (time.perf_counter() - start)
+    rng = np.random.default_rng(0)
+
+    def run(n: int) -> int:
+        batches = max(1, n // num_envs)
+        for action in rng.uniform(-1, 1, (batches, *envs.action_space.shape)).astype(np.float32):
+            envs.step(action)
+        return batches * num_envs
+
+    run(warmup)
+    rate = median_rate(run, steps, windows)
     envs.close()
     return rate
 
 
-def timed_learn(model, steps: int, warmup: int) -> tuple[float, int]:
+def timed_learn(model, steps: int, warmup: int, windows: int) -> tuple[float, int]:
     """(env steps/s, env steps) of ``model.learn`` after an untimed warm-up."""
     model.learn(warmup)
-    before = model.num_timesteps
-    start = time.perf_counter()
-    model.learn(steps, reset_num_timesteps=False)
-    elapsed = time.perf_counter() - start
-    done = model.num_timesteps - before
-    return done / elapsed, done
+
+    def run(n: int) -> int:
+        before = model.num_timesteps
+        model.learn(n, reset_num_timesteps=False)
+        return model.num_timesteps - before
+
+    return median_rate(run, steps, windows)
 
 
 def machine() -> str:
@@ -154,6 +175,7 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--bfm", default=None, help="BFM checkpoint folder (default: the shipped model, else an untrained cpu-preset FB)")
     parser.add_argument("--steps", nargs="*", default=[], metavar="KEY=N", help=f"env steps per row, defaults {DEFAULT_STEPS}")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--windows", type=int, default=3, help="timed windows per row (the row reports the median)")
     parser.add_argument("--out", default="benchmarks/results/fps.md", help="markdown file to write")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -168,12 +190,15 @@ def main(argv: list[str] | None = None) -> str:
         rates[key or name] = rate
         print(f"{name}: {rate:,.0f} env steps/s ({n} steps)", flush=True)
 
-    raw = raw_single(args.env, steps["raw"], WARMUP_STEPS["raw"])
-    row("raw env, single (`gym.make`, random actions)", steps["raw"], raw)
-    row("raw env, batched (`gym.make_vec`, n=10, random actions)", steps["vec"], raw_batched(args.env, steps["vec"], WARMUP_STEPS["vec"]))
+    if args.windows < 1:
+        raise SystemExit(f"--windows must be at least 1, got {args.windows}")
+    raw, n = raw_single(args.env, steps["raw"], WARMUP_STEPS["raw"], args.windows)
+    row("raw env, single (`gym.make`, random actions)", n, raw)
+    vec, n = raw_batched(args.env, steps["vec"], WARMUP_STEPS["vec"], args.windows)
+    row("raw env, batched (`gym.make_vec`, n=10, random actions)", n, vec)
 
     lola = LoLA("BFMPolicy", BFMLatentEnv(args.env, bfm), seed=0)
-    lola_rate, n = timed_learn(lola, steps["lola"], WARMUP_STEPS["lola"])
+    lola_rate, n = timed_learn(lola, steps["lola"], WARMUP_STEPS["lola"], args.windows)
     row(f"LoLA (defaults: {lola.n_trajectories} trajectories x {lola.lookahead_horizon} steps per update)", n, lola_rate, f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single")
 
     medium = ", fp32 matmuls in bf16 (`torch.set_float32_matmul_precision('medium')`)"
@@ -193,7 +218,7 @@ def main(argv: list[str] | None = None) -> str:
     ):
         torch.set_float32_matmul_precision(precision)
         torch.set_num_threads(threads or args.threads)
-        rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key])
+        rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key], args.windows)
         row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached", "rela_unfused") else "", key=key)
     torch.set_float32_matmul_precision("highest")
     torch.set_num_threads(args.threads)
@@ -216,7 +241,7 @@ def main(argv: list[str] | None = None) -> str:
         f"- BFM: {bfm_line}",
         f"- date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}",
         "",
-        "| run | env steps timed | env steps/s | target |",
+        f"| run | env steps timed | env steps/s (median of {args.windows} windows) | target |",
         "|---|---:|---:|---|",
         *(f"| {name} | {n:,} | {rate:,.1f} | {target} |" for name, n, rate, target in rows),
         "",
