@@ -155,3 +155,19 @@ def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
     assert table[4] == "| 1 | 0.05 | +10.0 | 110 | 60 |"
     assert table[5] == "| 2 | 0.15 | +5.0 | 150 | 10 |"
     assert rank_sweep.parse_label("td3_init") == ("td3_init", {})
+
+
+def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
+    """Latent i runs from the same start as z_r's episode i, so sigma = 0 gives z_r's returns."""
+    import importlib.util
+
+    from sb3_latent.bfm import load_pretrained
+
+    spec = importlib.util.spec_from_file_location("latent_landscape", SCRIPT.with_name("latent_landscape.py"))
+    landscape = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(landscape)
+    zero_shot_row, perturbed_row = landscape.landscape_rows(load_pretrained(), "pointmass_maze", ["loop"], [0.0], 2, 0)
+    zero_shot_cells, perturbed_cells = zero_shot_row.split("|"), perturbed_row.split("|")
+    assert perturbed_cells[3].strip() == "1.000"
+    assert perturbed_cells[4:6] == zero_shot_cells[4:6]
+    assert perturbed_cells[6].strip() == "0%"
