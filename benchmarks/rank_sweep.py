@@ -30,6 +30,18 @@ def parse_label(label: str) -> tuple[str, dict[str, str]]:
     return match.group("algo"), dict(item.split("=", 1) for item in overrides.split(",")) if overrides else {}
 
 
+def task_order(task: str) -> tuple[int, str]:
+    """Sort key: a registered id's place in its domain's task list (the order of the paper's
+    tables), other names after them by name."""
+    from sb3_latent.envs import TASKS, parse_env_id
+
+    try:
+        domain, name = parse_env_id(task)
+        return TASKS[domain].index(name), ""
+    except (KeyError, ValueError):
+        return len(max(TASKS.values(), key=len)), task
+
+
 def final_rows(csv_path: Path) -> list[dict[str, str]]:
     """The last evaluation row of every (variant, task, seed) run."""
     with csv_path.open() as f:
@@ -47,7 +59,7 @@ def final_rows(csv_path: Path) -> list[dict[str, str]]:
 def rank_table(csv_path: Path, top: int | None = None) -> str:
     """The ranked markdown table of the sweep in ``csv_path``."""
     finals = final_rows(csv_path)
-    tasks = list(dict.fromkeys(row["task"] for row in finals))
+    tasks = sorted(dict.fromkeys(row["task"] for row in finals), key=task_order)
     gains: dict[str, list[float]] = defaultdict(list)
     returns: dict[tuple[str, str], list[float]] = defaultdict(list)
     zero_shot: dict[str, list[float]] = defaultdict(list)
