@@ -49,8 +49,9 @@ def landscape_rows(bfm, domain: str, tasks: list[str], sigmas: list[float], n_la
             z = bfm.project_z(z_r + sigma * noise)
             cos = torch.nn.functional.cosine_similarity(z, z_r.expand_as(z)).mean().item()
             returns = evaluate_latents(bfm, task_id, z, n_episodes=n_latents)
-            # Paired with z_r's episode from the same start: the starts' own spread cancels.
-            above = (returns > zero_shot).mean()
+            # Paired with z_r's episode from the same start (the starts' own spread cancels), by
+            # more than 1: the reach rewards leave returns of ~1e-9 far from their target.
+            above = (returns > zero_shot + 1.0).mean()
             rows.append(
                 f"| {task} | {sigma:g} | {cos:.3f} | {returns.mean():.1f} | {returns.min():.0f} - {returns.max():.0f} | {above:.0%} |"
             )
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> str:
         "",
         f"Each row: {args.latents} latents project(z_r + sigma eps), one episode each (latent i from start i of "
         "`reset(seed=0)`); the z_r row runs z_r from the same starts. `mean` estimates LoLA's smoothed objective "
-        "J_sigma at mu = z_r; `above` is the share of latents whose return beats z_r's from the same start.",
+        "J_sigma at mu = z_r; `above` is the share of latents whose return beats z_r's from the same start by more than 1.",
         "",
         "| task | sigma | mean cos to z_r | mean return | min - max | above |",
         "|---|---|---|---|---|---|",
