@@ -43,9 +43,16 @@ def test_train_resume_and_export(dataset, tmp_path):
 
     with pytest.raises(SystemExit, match="--resume"):
         train(dataset, out, 60)  # never overwrites a run by accident
+    first_log = (out / "logs" / "progress.csv").read_text()
     train(dataset, out, 60, "--resume")
     with (out / "zero_shot.csv").open() as f:
         assert [r["updates"] for r in csv.DictReader(f)][-1] == "60"
+    # Nothing the first part wrote is lost: its log is kept under its last update, its command above the resumed one.
+    assert (out / "logs" / "progress_until_40.csv").read_text() == first_log
+    with (out / "logs" / "progress.csv").open() as f:
+        assert [float(r["time/updates"]) for r in csv.DictReader(f)] == [50.0, 60.0]
+    commands = (out / "command.txt").read_text().splitlines()
+    assert commands[1] == "# resumed at 40 updates:" and commands[2].endswith("--resume")
 
     shipped = export_model(out / "checkpoint", tmp_path / "frozen")
     assert sorted(p.name for p in shipped.iterdir()) == ["config.json", "inference_buffer.safetensors", "model.safetensors"]

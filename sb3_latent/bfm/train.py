@@ -9,7 +9,8 @@ The output folder gets ``checkpoint/`` (the exported model, loadable with
 :func:`sb3_latent.bfm.load_bfm`, plus ``trainer.safetensors`` to resume), TensorBoard and CSV
 logs of every loss under ``logs/``, and ``zero_shot.csv``, the zero-shot return on the
 evaluation tasks along training. Run the same command with ``--resume`` to continue a killed
-run from its last checkpoint.
+run from its last checkpoint (or a finished one to a larger ``--steps``): the earlier CSV log is
+kept as ``logs/progress_until_<updates>.csv`` and ``command.txt`` lists every command of the run.
 """
 
 from __future__ import annotations
@@ -100,7 +101,8 @@ def load_dataset(folders: list[str], max_episodes: int | None):
     }
 
 
-def run(args: argparse.Namespace) -> Path:
+def run(args: argparse.Namespace, argv: list[str]) -> Path:
+    """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
 
     if args.threads:
@@ -140,7 +142,15 @@ def run(args: argparse.Namespace) -> Path:
         trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
     model.set_inference_buffer(buffer)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "command.txt").write_text("python -m sb3_latent.bfm.train " + shlex.join(sys.argv[1:]) + "\n")
+    command = "python -m sb3_latent.bfm.train " + shlex.join(argv) + "\n"
+    if trainer.num_updates:
+        # A resumed run keeps what the interrupted one wrote: its commands, and its CSV log
+        # (SB3's CSV writer truncates the file it opens), moved aside under its last update.
+        command = (out / "command.txt").read_text() + f"# resumed at {trainer.num_updates} updates:\n" + command
+        previous_log = out / "logs" / "progress.csv"
+        if previous_log.exists():
+            previous_log.rename(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv"))
+    (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
     eval_file = out / "zero_shot.csv"
@@ -174,6 +184,8 @@ def run(args: argparse.Namespace) -> Path:
                 for key, value in losses.items():
                     logger.record(f"train/{key}", value)
                 logger.record("time/updates_per_s", bar.format_dict["rate"] or 0.0)
+            if step % args.log_every == 0 or step % args.eval_every == 0:
+                logger.record("time/updates", step)
             if tasks and step % args.eval_every == 0:
                 evaluate()
             if step % args.checkpoint_every == 0 or step == args.steps:
@@ -185,7 +197,8 @@ def run(args: argparse.Namespace) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    run(build_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    run(build_parser().parse_args(argv), argv)
 
 
 if __name__ == "__main__":
