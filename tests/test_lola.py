@@ -232,7 +232,7 @@ def test_lola_from_the_id_alone():
 def test_lola_beats_zero_shot_on_the_shipped_model():
     """The main claim on the shipped FB: 20 episodes of interaction (LoLA's defaults, rollouts
     counted) improve on the zero-shot return of reach_top_left by at least the paper's 10%,
-    on average over three seeds (the benchmark grid measured 205 -> 900-962)."""
+    on average over three seeds (the benchmark grid measured 512 -> 752-833)."""
     from sb3_latent.bfm import evaluate_latents
 
     env = gym.make(LATENT)
