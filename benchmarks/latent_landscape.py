@@ -23,7 +23,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import sb3_latent  # noqa: F401  (registers the ids)
