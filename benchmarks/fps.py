@@ -40,7 +40,7 @@ from sb3_latent.data.explorers import HoldExplorer
 from sb3_latent.envs.suite import parse_env_id
 
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
-#: Env steps timed per row (sized for about 3 minutes in all on one busy CPU core).
+#: Env steps timed per row (about 5 minutes in all on one quiet CPU core here).
 DEFAULT_STEPS = {
     "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 2_000, "rela_uncached": 1_500, "rela_unfused": 2_000, "rela_pd4": 2_500,
     "rela_2threads": 2_500, "rela_medium": 2_500, "rela_medium_2threads": 3_000, "td3i": 600, "td3i_medium": 1_000,
