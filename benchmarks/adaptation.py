@@ -114,7 +114,13 @@ def build_model(spec: RunSpec):
     for key, value in spec.overrides:
         # A dotted key sets one entry of a dict-valued hyperparameter: policy_kwargs.log_std_init.
         outer, _, inner = key.partition(".")
-        params[outer] = {**(params.get(outer) or {}), inner: value} if inner else value
+        if not inner:
+            params[key] = value
+            continue
+        entries = params.get(outer) or {}
+        if not isinstance(entries, dict):
+            raise ValueError(f"--set {key}: zoo_hyperparams/{spec.algo}.yml's {outer!r} is {entries!r}, not a dict")
+        params[outer] = {**entries, inner: value}
     noise_type, noise_std = params.pop("noise_type", None), params.pop("noise_std", 0.0)
     if noise_type == "normal":
         n_actions = (env if latent else env.task_env).action_space.shape[0]

@@ -178,6 +178,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--windows", type=int, default=3, help="timed windows per row (the row reports the median)")
     parser.add_argument("--out", default="benchmarks/results/fps.md", help="markdown file to write")
     args = parser.parse_args(argv)
+    if args.windows < 1:
+        raise SystemExit(f"--windows must be at least 1, got {args.windows}")
     torch.set_num_threads(args.threads)
     steps = parse_steps(args.steps)
     bfm, bfm_line = resolve_bfm(args.bfm, args.env)
@@ -190,8 +192,6 @@ def main(argv: list[str] | None = None) -> str:
         rates[key or name] = rate
         print(f"{name}: {rate:,.0f} env steps/s ({n} steps)", flush=True)
 
-    if args.windows < 1:
-        raise SystemExit(f"--windows must be at least 1, got {args.windows}")
     raw, n = raw_single(args.env, steps["raw"], WARMUP_STEPS["raw"], args.windows)
     row("raw env, single (`gym.make`, random actions)", n, raw)
     vec, n = raw_batched(args.env, steps["vec"], WARMUP_STEPS["vec"], args.windows)

@@ -89,6 +89,9 @@ def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
     assert model.policy.log_std.detach().exp().allclose(model.policy.log_std.new_tensor(math.exp(-2.3)))
     with pytest.raises(SystemExit, match="KEY.SUBKEY"):
         adaptation.parse_sweep(["policy_kwargs={log_std_init: -2.3}"])
+    not_a_dict = adaptation.RunSpec(spec.bfm, spec.task, "lola", 0, 1, 1, 1, overrides=(("learning_rate.x", 1.0),))
+    with pytest.raises(ValueError, match="'learning_rate' is 0.15, not a dict"):
+        adaptation.build_model(not_a_dict)
 
 
 def test_variants_on_part_of_the_grid_are_reported_apart():

@@ -184,13 +184,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
                 for key, value in losses.items():
                     logger.record(f"train/{key}", value)
                 logger.record("time/updates_per_s", bar.format_dict["rate"] or 0.0)
-            if step % args.log_every == 0 or step % args.eval_every == 0:
-                logger.record("time/updates", step)
             if tasks and step % args.eval_every == 0:
                 evaluate()
             if step % args.checkpoint_every == 0 or step == args.steps:
                 save()
             if step % args.log_every == 0 or step % args.eval_every == 0:
+                logger.record("time/updates", step)
                 logger.dump(step)
     tqdm.write(f"done: {trainer.num_updates} updates in {time.time() - start:.0f} s; model at {checkpoint_dir}")
     return checkpoint_dir
