@@ -273,9 +273,9 @@ def test_actor_pessimism_combines_the_twin_heads(pessimism):
 
 
 @pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
-def test_state_only_parts_reproduce_act_and_successor_features(kind):
+def test_state_only_parts_reproduce_act_and_q_value(kind):
     """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
-    finishing them from those parts must give the full networks' outputs."""
+    finishing them from those parts must give the full networks' outputs (Q through the value head)."""
     from sb3_latent.bfm.train import MODELS
 
     model_cls, _ = MODELS[kind]
@@ -286,7 +286,8 @@ def test_state_only_parts_reproduce_act_and_successor_features(kind):
     with torch.no_grad():
         for latent in (z, model.sample_z(64)):  # one latent for the batch, or one per row
             torch.testing.assert_close(model.act_from_observation_part(model.act_observation_part(obs), latent), model.act(obs, latent))
+            w = torch.randn(8)
             torch.testing.assert_close(
-                model.successor_features_from_latent_part(model.successor_latent_part(obs, latent), obs, action),
-                model.successor_features(obs, action, latent),
+                model.q_value_from_latent_part(model.successor_latent_part(obs, latent), obs, action, w),
+                (model.successor_features(obs, action, latent) * w).sum(-1),
             )

@@ -178,10 +178,6 @@ class BaseBFM(nn.Module, abc.ABC):
         """The action-independent part of ``successor_features(obs, a, z)``, ``[heads, batch, k]``."""
         return self.successor_network.latent_part(*self._obs_and_z(obs, z))
 
-    def successor_features_from_latent_part(self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike) -> torch.Tensor:
-        """``successor_features(obs, action, z)`` from ``successor_latent_part(obs, z)``."""
-        return self.successor_network.forward_from_latent_part(latent_part, self._as_tensor(obs), self._as_tensor(action)).mean(0)
-
     def infer_z(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         """Zero-shot latent z_r = project(w_r) (paper Section 2)."""
         return self.project_z(self.reward_weights(next_obs, reward))
@@ -196,8 +192,19 @@ class BaseBFM(nn.Module, abc.ABC):
         return self.project_z(z)
 
     def q_value(self, obs: TensorLike, action: TensorLike, z: TensorLike, reward_weights: TensorLike) -> torch.Tensor:
-        """``psi(s, a, z)^T w_r``: the model's estimate of Q^{pi_z}_r (uses w_r, never z_r)."""
-        return (self.successor_features(obs, action, z) * self._as_tensor(reward_weights)).sum(-1)
+        """``psi(s, a, z)^T w_r``, shape ``[batch]``: the model's estimate of Q^{pi_z}_r (uses w_r,
+        never z_r). psi is the mean of the successor network's heads (every model here), and
+        the dot product is taken inside the network's output layer
+        (:meth:`~sb3_latent.bfm.nn.ForwardNetwork.value`): same number, fewer FLOPs."""
+        obs, z = self._obs_and_z(obs, z)
+        return self.successor_network.value(obs, self._as_tensor(action), z, self._as_tensor(reward_weights)).mean(0).squeeze(-1)
+
+    def q_value_from_latent_part(
+        self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike, reward_weights: TensorLike
+    ) -> torch.Tensor:
+        """``q_value(obs, action, z, reward_weights)`` from ``successor_latent_part(obs, z)``, shape ``[batch]``."""
+        network, obs = self.successor_network, self._as_tensor(obs)
+        return network.value_from_latent_part(latent_part, obs, self._as_tensor(action), self._as_tensor(reward_weights)).mean(0).squeeze(-1)
 
     def set_inference_buffer(self, buffer: InferenceBuffer) -> None:
         """Attach the states used for reward inference (kept in the checkpoint)."""

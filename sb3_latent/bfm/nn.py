@@ -104,26 +104,45 @@ class ForwardNetwork(nn.Module):
         )
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        z = project_to_sphere(z)
+        return self.head(self.embed(obs, action, z))
+
+    def value(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor, reward_weights: torch.Tensor) -> torch.Tensor:
+        """``forward(obs, action, z) @ reward_weights``, shape ``[num_heads, batch, 1]``, with the
+        output layer contracted with ``reward_weights`` first (:meth:`_value_output`)."""
+        hidden = self.head[1](self.head[0](self.embed(obs, action, z)))
+        return self._value_output(hidden, reward_weights)
+
+    def embed(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The two towers' embeddings side by side, the head's input: ``[num_heads, batch, 2 * embedding]``."""
         sa = self.embed_sa(torch.cat([obs, action], dim=-1))
-        sz = self.embed_sz(torch.cat([obs, z], dim=-1))
-        return self.head(torch.cat([sa, sz], dim=-1))
+        sz = self.embed_sz(torch.cat([obs, project_to_sphere(z)], dim=-1))
+        return torch.cat([sa, sz], dim=-1)
+
+    def _value_output(self, hidden: torch.Tensor, reward_weights: torch.Tensor) -> torch.Tensor:
+        """The output layer followed by the dot product with ``w``: (h W + b)^T w = h (W w) + b^T w.
+        The same number (up to rounding) as ``head[2](hidden) @ w``, but the [hidden, d] matmul
+        becomes a [hidden, 1] one, forward and backward (ReLA's base critic, LoLA's bootstrap)."""
+        last = self.head[2]
+        w = reward_weights.reshape(-1, 1)
+        return torch.baddbmm(last.bias @ w, hidden, last.weight @ w)
 
     def latent_part(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """The part of the head's first pre-activation that does not depend on the action:
         ``W_sz embed_sz(s, z) + b``, shape ``[num_heads, batch, hidden]``. With a frozen
         network and a fixed z it is a function of s alone, which a replay buffer can store
-        once per state (ReLA's psi(s', ., z_r)); :meth:`forward_from_latent_part` finishes F."""
+        once per state (ReLA's psi(s', ., z_r)); :meth:`value_from_latent_part` finishes F^T w."""
         first = self.head[0]
         sz = self.embed_sz(torch.cat([obs, project_to_sphere(z)], dim=-1))
         return torch.baddbmm(first.bias, sz, first.weight[:, sz.shape[-1] :])
 
-    def forward_from_latent_part(self, latent_part: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``forward(obs, action, z)`` given ``latent_part(obs, z)`` (equal up to rounding):
-        only the action side and the rest of the head are evaluated."""
+    def value_from_latent_part(
+        self, latent_part: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, reward_weights: torch.Tensor
+    ) -> torch.Tensor:
+        """``value(obs, action, z, reward_weights)`` given ``latent_part(obs, z)`` (equal up to
+        rounding), ``[num_heads, batch, 1]``: only the action side and the rest of the head are evaluated."""
         sa = self.embed_sa(torch.cat([obs, action], dim=-1))
         hidden = F.relu(torch.baddbmm(latent_part, sa, self.head[0].weight[:, : sa.shape[-1]]))
-        return self.head[2](hidden)
+        return self._value_output(hidden, reward_weights)
 
 
 class ActorNetwork(nn.Module):
@@ -158,8 +177,9 @@ class ActorNetwork(nn.Module):
         sz_first, head_first = self.embed_sz[0], self.head[0]
         sz_pre, head_pre = observation_part.chunk(2, dim=-1)
         obs_dim = sz_first.in_features - z.shape[-1]
-        x = sz_pre + F.linear(project_to_sphere(z), sz_first.weight[:, obs_dim:])
-        sz = self.embed_sz[1:](x)
+        sz = sz_pre + F.linear(project_to_sphere(z), sz_first.weight[:, obs_dim:])
+        for layer in list(self.embed_sz)[1:]:  # not embed_sz[1:], which builds a new Sequential per call
+            sz = layer(sz)
         hidden = F.relu(head_pre + F.linear(sz, head_first.weight[:, head_first.in_features - sz.shape[-1] :]))
         return torch.tanh(self.head[2](hidden))
 

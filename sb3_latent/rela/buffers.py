@@ -148,14 +148,15 @@ class BaseValueReplayBuffer(ReplayBuffer):
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
         )
+        # Every array here is a fresh copy (fancy indexing): the tensors may share its memory.
         base_values = None
         if self._base_value_fn is not None:
-            base_values = self.to_torch(self.base_values[batch_inds, env_indices].reshape(-1, 1))
+            base_values = self.to_torch(self.base_values[batch_inds, env_indices].reshape(-1, 1), copy=False)
         next_state_parts = None
         if self._next_state_parts_fn is not None:
-            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices]) for name, part in self.next_state_parts.items()}
+            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices], copy=False) for name, part in self.next_state_parts.items()}
         return BaseValueReplayBufferSamples(
-            *tuple(map(self.to_torch, data)), base_values=base_values, next_state_parts=next_state_parts
+            *(self.to_torch(array, copy=False) for array in data), base_values=base_values, next_state_parts=next_state_parts
         )
 
     def __setstate__(self, state: dict[str, Any]) -> None:

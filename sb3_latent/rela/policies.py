@@ -298,10 +298,10 @@ class ResidualLatentPolicy(BasePolicy):
             :meth:`next_state_parts`, if at hand (same value, less work).
         """
         if successor_part is None:
-            psi = self.bfm.successor_features(obs.float(), action, self.z_r)
+            value = self.bfm.q_value(obs.float(), action, self.z_r, self.w_r)
         else:
-            psi = self.bfm.successor_features_from_latent_part(successor_part.transpose(0, 1), obs.float(), action)
-        return (psi * self.w_r).sum(-1, keepdim=True)
+            value = self.bfm.q_value_from_latent_part(successor_part.transpose(0, 1), obs.float(), action, self.w_r)
+        return value.unsqueeze(-1)
 
     def next_state_parts(self, obs: th.Tensor) -> dict[str, th.Tensor]:
         """The parts of pi_z(s) and psi(s, ., z_r) that depend on s alone while the BFM is
@@ -324,9 +324,12 @@ class ResidualLatentPolicy(BasePolicy):
         return self.actor(observation)
 
     def set_training_mode(self, mode: bool) -> None:
-        self.actor.set_training_mode(mode)
-        self.critic.set_training_mode(mode)
-        self.training = mode
+        # SB3 calls this before every action and every update; nn.Module.train() walks all
+        # submodules, so skip it when the mode does not change (no layer here depends on it).
+        if mode != self.training:
+            self.actor.set_training_mode(mode)
+            self.critic.set_training_mode(mode)
+            self.training = mode
 
 
 class ZeroShotTD3Policy(TD3Policy):

@@ -35,12 +35,11 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_latent.bfm.base import BaseBFM, load_bfm
-from sb3_latent.bfm.nn import project_to_cap
+from sb3_latent.bfm.nn import project_to_cap, soft_update
 from sb3_latent.bfm.pretrained import default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
@@ -458,6 +457,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         actor_losses, critic_losses = [], []
+        critic_params = list(self.critic.parameters())
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
@@ -497,12 +497,15 @@ class ReLA(BFMAdaptationMixin, TD3):
                 critic_losses.append(critic_loss.item())
 
             if actor_step:
-                self.critic.requires_grad_(False)  # the actor's backward only needs d/da
+                # The actor's backward only needs d/da: no gradient for the critic's weights.
+                for param in critic_params:
+                    param.requires_grad_(False)
                 q = self.critic.q1_forward(data.next_observations, next_actions)
                 if next_base is not None:
                     q = q + next_base
                 actor_loss = -q.mean()
-                self.critic.requires_grad_(True)
+                for param in critic_params:
+                    param.requires_grad_(True)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
                     if self.trust_region_min_cos is not None:
@@ -510,7 +513,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                             self.actor.z.copy_(project_to_cap(self.actor.z, policy.z_r, self.trust_region_min_cos))
                     actor_losses.append(actor_loss.item())
             if delayed_step:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                soft_update(self.critic_target, self.critic, self.tau)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if actor_losses:
