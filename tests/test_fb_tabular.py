@@ -55,3 +55,38 @@ def test_target_pessimism_spans_min_to_mean_of_the_twin_heads():
     torch.testing.assert_close(combine_twin_heads(heads, 0.0), heads.mean(0))
     half = combine_twin_heads(heads, 0.5)
     assert (half <= heads.mean(0)).all() and (half >= heads.min(0).values).all()
+
+
+def _loss_terms_by_the_n_by_n_measure(forward, backward, target_m, discount):
+    """The FB loss written literally: form M_k = F_k B^T and mask its diagonal."""
+    n = backward.shape[0]
+    diff = forward @ backward.T - discount.reshape(-1, 1) * target_m
+    off_diagonal = ~torch.eye(n, dtype=torch.bool)
+    return 0.5 * diff[:, off_diagonal].pow(2).mean(-1).sum(), -torch.diagonal(diff, dim1=1, dim2=2).mean(-1).sum()
+
+
+def _orthonormality_by_the_n_by_n_covariance(backward):
+    n = backward.shape[0]
+    cov = backward @ backward.T
+    return -cov.diagonal().mean() + 0.5 * cov[~torch.eye(n, dtype=torch.bool)].pow(2).mean()
+
+
+def test_gram_forms_of_the_losses_match_the_n_by_n_forms():
+    """fb_loss_terms and orthonormality_loss never form the n x n matrices: their values and
+    gradients must still be those of the literal n x n formulas."""
+    torch.manual_seed(0)
+    heads, n, d = 2, 64, 8
+    forward = torch.randn(heads, n, d, dtype=torch.float64, requires_grad=True)
+    backward = torch.randn(n, d, dtype=torch.float64, requires_grad=True)
+    target_m, discount = torch.randn(n, n, dtype=torch.float64), torch.rand(n, dtype=torch.float64)
+    for fast, literal in (
+        (fb_loss_terms(forward, backward, target_m, discount), _loss_terms_by_the_n_by_n_measure(forward, backward, target_m, discount)),
+        ((orthonormality_loss(backward),), (_orthonormality_by_the_n_by_n_covariance(backward),)),
+    ):
+        for a, b in zip(fast, literal):
+            torch.testing.assert_close(a, b)
+            for grad_a, grad_b in zip(torch.autograd.grad(a, (forward, backward), retain_graph=True, allow_unused=True), torch.autograd.grad(b, (forward, backward), retain_graph=True, allow_unused=True)):
+                if grad_a is None:
+                    assert grad_b is None
+                else:
+                    torch.testing.assert_close(grad_a, grad_b)

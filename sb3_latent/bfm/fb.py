@@ -143,13 +143,6 @@ class FBModel(BaseBFM):
         self.backward_cov_inv.copy_(torch.linalg.pinv(cov, hermitian=True))
 
 
-def _off_diagonal_mean_square(matrix: torch.Tensor, diagonal: torch.Tensor) -> torch.Tensor:
-    """Mean of the squared off-diagonal entries of (a batch of) square matrices; subtracting
-    the diagonal avoids boolean masking, which costs more than the matmuls here."""
-    n = matrix.shape[-1]
-    return (matrix.pow(2).sum((-2, -1)) - diagonal.pow(2).sum(-1)) / (n * (n - 1))
-
-
 def fb_loss_terms(
     forward: torch.Tensor, backward: torch.Tensor, target_m: torch.Tensor, discount: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -162,21 +155,33 @@ def fb_loss_terms(
     summed over heads: other transitions' next states s'_j serve as samples of rho, and the
     diagonal pairs each (s, a) with its own s'. Its minimiser is F^T B rho = M^{pi_z}.
 
+    M_k itself is never formed. With T = discount * target_m, the square sum over all pairs is
+    sum_ij (M_ij - T_ij)^2 = <F^T F, B^T B> - 2 <F, T B> + ||T||^2 (d x d Gram matrices and
+    one [n, n] x [n, d] product, shared by the heads), and the diagonal pairs are row-wise
+    dot products. Same value and gradients as the n x n form, up to rounding, with about half
+    its FLOPs and none of its passes over [heads, n, n] tensors.
+
     :param forward: ``[heads, n, d]``.
     :param backward: ``[n, d]``.
     :param target_m: ``[n, n]``.
     :param discount: ``[n]``, gamma times the data's discount.
     :return: the off-diagonal and diagonal terms.
     """
-    m = torch.matmul(forward, backward.T)
-    diff = m - discount.reshape(1, -1, 1) * target_m
-    diff_diag = torch.diagonal(diff, dim1=1, dim2=2)
-    return 0.5 * _off_diagonal_mean_square(diff, diff_diag).sum(), -diff_diag.mean(-1).sum()
+    n = backward.shape[0]
+    target = discount.reshape(-1, 1) * target_m
+    # F^T F and B^T B are symmetric, so trace((F^T F)(B^T B)) is their elementwise product's sum.
+    m_square = ((forward.transpose(-2, -1) @ forward) * (backward.T @ backward)).sum((-2, -1))
+    cross = (forward * (target @ backward)).sum((-2, -1))
+    diff_diag = (forward * backward).sum(-1) - target.diagonal()
+    off_diagonal = (m_square - 2 * cross + target.pow(2).sum() - diff_diag.pow(2).sum(-1)) / (n * (n - 1))
+    return 0.5 * off_diagonal.sum(), -diff_diag.mean(-1).sum()
 
 
 def combine_twin_heads(heads: torch.Tensor, pessimism: float) -> torch.Tensor:
     """mean_k - pessimism * |head_1 - head_2| / 2 of twin heads ``[2, ...]``: their minimum for
     ``pessimism=1``, their mean for 0 (``FBConfig.target_pessimism`` and ``actor_pessimism``)."""
+    if pessimism == 1:
+        return torch.minimum(heads[0], heads[1])  # the same value in one pass instead of five
     combined = heads.mean(0)
     if pessimism:
         combined = combined - pessimism * (heads[0] - heads[1]).abs() / 2
@@ -185,9 +190,13 @@ def combine_twin_heads(heads: torch.Tensor, pessimism: float) -> torch.Tensor:
 
 def orthonormality_loss(backward: torch.Tensor) -> torch.Tensor:
     """Half of ||E[B B^T] - I||^2 up to a constant, estimated on a batch: pushes B towards
-    orthonormal features under rho."""
-    cov = backward @ backward.T
-    return -cov.diagonal().mean() + 0.5 * _off_diagonal_mean_square(cov, cov.diagonal())
+    orthonormal features under rho. With C = B B^T (never formed): -mean_i C_ii plus half the
+    mean of C_ij^2 over i != j, where sum_ij C_ij^2 = ||B^T B||^2 (a d x d Gram matrix) and
+    C_ii = ||B_i||^2."""
+    n = backward.shape[0]
+    norms = backward.pow(2).sum(-1)
+    off_diagonal = ((backward.T @ backward).pow(2).sum() - norms.pow(2).sum()) / (n * (n - 1))
+    return -norms.mean() + 0.5 * off_diagonal
 
 
 class FBTrainer(BaseTrainer):
