@@ -65,7 +65,11 @@ class EnsembleLayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, features))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+        # One layer_norm per member, with its affine parameters applied inside the kernel: less
+        # memory traffic than normalising all members at once and then scaling and shifting in
+        # two more passes (measured faster, forward and backward, at the cpu presets' sizes).
+        features = x.shape[-1:]
+        return torch.stack([F.layer_norm(member, features, weight[0], bias[0]) for member, weight, bias in zip(x, self.weight, self.bias)])
 
 
 def _input_block(n: int | None, in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:
