@@ -50,10 +50,11 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
         assert len(list(csv.DictReader(f))) == 8
 
 
-def load_script():
+def load_benchmark(name: str = "adaptation"):
+    """A script of ``benchmarks/`` as a module."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("adaptation_benchmark", SCRIPT)
+    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", SCRIPT.with_name(f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
@@ -61,7 +62,7 @@ def load_script():
 
 
 def test_set_sweeps_the_grid_of_its_axes():
-    adaptation = load_script()
+    adaptation = load_benchmark()
     points = adaptation.parse_sweep(["learning_rate=0.05,0.1", "lookahead_horizon=50,250"])
     assert points == [
         (("learning_rate", 0.05), ("lookahead_horizon", 50)),
@@ -80,7 +81,7 @@ def test_set_sweeps_the_grid_of_its_axes():
 def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
     import math
 
-    adaptation = load_script()
+    adaptation = load_benchmark()
     points = adaptation.parse_sweep(["policy_kwargs.log_std_init=-2.3,-0.69"])
     assert points == [(("policy_kwargs.log_std_init", -2.3),), (("policy_kwargs.log_std_init", -0.69),)]
     spec = adaptation.RunSpec("pointmass_maze_fb", "sb3_latent/pointmass_maze-square-v0", "lola", 0, 1, 1, 1, overrides=points[0])
@@ -95,7 +96,7 @@ def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
 
 
 def test_variants_on_part_of_the_grid_are_reported_apart():
-    adaptation = load_script()
+    adaptation = load_benchmark()
     rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]
     rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
     assert adaptation.split_variants(rows) == (["lola", "rela"], ["rela[trust_region_min_cos=0.99]"])
@@ -107,7 +108,7 @@ def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeyp
     labelled with its budget and the overshoot must not accumulate over the points."""
     import numpy as np
 
-    adaptation = load_script()
+    adaptation = load_benchmark()
 
     class BlockStepper:
         block = 2500  # LoLA's default update: 10 trajectories x 250 steps
@@ -133,11 +134,7 @@ def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeyp
 
 
 def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("rank_sweep", SCRIPT.with_name("rank_sweep.py"))
-    rank_sweep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rank_sweep)
+    rank_sweep = load_benchmark("rank_sweep")
     fields = ["bfm", "task", "algo", "seed", "episodes", "return_mean", "zero_shot"]
     rows = [
         # lr 0.05 gains +10 on a and +10 on b; lr 0.15 gains +50 on a but loses 40 on b; its
@@ -162,15 +159,28 @@ def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
 
 def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
     """Latent i runs from the same start as z_r's episode i, so sigma = 0 gives z_r's returns."""
-    import importlib.util
-
     from sb3_latent.bfm import load_pretrained
 
-    spec = importlib.util.spec_from_file_location("latent_landscape", SCRIPT.with_name("latent_landscape.py"))
-    landscape = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(landscape)
-    zero_shot_row, perturbed_row = landscape.landscape_rows(load_pretrained(), "pointmass_maze", ["loop"], [0.0], 2, 0)
+    zero_shot_row, perturbed_row = load_benchmark("latent_landscape").landscape_rows(load_pretrained(), "pointmass_maze", ["loop"], [0.0], 2, 0)
     zero_shot_cells, perturbed_cells = zero_shot_row.split("|"), perturbed_row.split("|")
     assert perturbed_cells[3].strip() == "1.000"
     assert perturbed_cells[4:6] == zero_shot_cells[4:6]
     assert perturbed_cells[6].strip() == "0%"
+
+
+
+def test_goal_latents_of_the_start_room_reach_its_target():
+    """project(B(g)) for the best-rewarded buffer states of reach_top_left is the shipped
+    model's own goal policy for that room: from the task's starts, in that room, it reaches."""
+    from sb3_latent.bfm import load_pretrained
+
+    (row,) = load_benchmark("goal_latents").goal_rows(load_pretrained(), "pointmass_maze", ["reach_top_left"], 2)
+    cells = [cell.strip() for cell in row.split("|")]
+    assert cells[1] == "reach_top_left" and cells[6] == "2 / 2"
+    assert float(cells[4]) > 100
+
+
+def test_goal_latents_refuses_a_model_without_goal_latents(capsys):
+    with pytest.raises(SystemExit):
+        load_benchmark("goal_latents").main(["--bfm", "pointmass_maze_hilp"])
+    assert "goal latents project(B(g)) are FB's" in capsys.readouterr().err
