@@ -184,3 +184,9 @@ def test_goal_latents_refuses_a_model_without_goal_latents(capsys):
     with pytest.raises(SystemExit):
         load_benchmark("goal_latents").main(["--bfm", "pointmass_maze_hilp"])
     assert "goal latents project(B(g)) are FB's" in capsys.readouterr().err
+
+
+def test_ab_compare_refuses_a_folder_that_is_not_a_checkout(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        load_benchmark("ab_compare").main(["--base", str(tmp_path), "--workload", "fb"])
+    assert f"--base {tmp_path.resolve()}: not a checkout of this package" in capsys.readouterr().err
