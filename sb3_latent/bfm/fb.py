@@ -161,7 +161,7 @@ def fb_loss_terms(
     dot products. Same value and gradients as the n x n form, up to rounding, with about half
     its FLOPs and none of its passes over [heads, n, n] tensors. Rounding: the value is a
     difference of terms of the size of ||M||^2, so when the TD residual is tiny against M it
-    keeps fewer digits (a 4e-4 relative error in fp32 for a loss 1e-5 of ||M||^2); the
+    keeps fewer digits (a 4e-4 relative error in fp32 for a loss 2e-4 of the mean M_ij^2); the
     gradients stay as accurate as the n x n form's (about 1e-6 relative in fp32).
 
     :param forward: ``[heads, n, d]``.
