@@ -23,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import subprocess
@@ -30,10 +31,10 @@ import sys
 from pathlib import Path
 
 PROLOGUE = r"""
-import sys, time, torch
+import sys, time, pathlib, torch
 sys.path.insert(0, sys.argv[1])
 import sb3_latent
-assert sb3_latent.__file__.startswith(sys.argv[1]), f"imported {sb3_latent.__file__}, not the checkout {sys.argv[1]}"
+assert pathlib.Path(sb3_latent.__file__).resolve().is_relative_to(pathlib.Path(sys.argv[1]).resolve()), f"imported {sb3_latent.__file__}, not the checkout {sys.argv[1]}"
 torch.set_num_threads(1)
 """
 
@@ -105,6 +106,8 @@ def main(argv: list[str] | None = None) -> float:
         parser.error(f"--repeats={args.repeats}: expected >= 1")
     if shutil.which("taskset") is None:
         parser.error("taskset (util-linux) is needed to pin each version to its own core")
+    if not {0, 1} <= os.sched_getaffinity(0):
+        parser.error(f"the two versions run at once on cores 0 and 1; this process may only use cores {sorted(os.sched_getaffinity(0))}")
     ratios = []
     for repeat in range(args.repeats):
         rates = run_pair(args.workload, base, new, (0, 1) if repeat % 2 == 0 else (1, 0))

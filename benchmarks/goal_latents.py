@@ -67,9 +67,10 @@ def main(argv: list[str] | None = None) -> str:
     path = Path(args.bfm) if Path(args.bfm).is_dir() else pretrained_path(args.bfm)
     bfm = load_bfm(path)
     if not isinstance(bfm, FBModel):
-        parser.error(f"--bfm {args.bfm}: goal latents project(B(g)) are FB's; this checkpoint holds a {type(bfm).__name__}")
-    if bfm.inference_buffer is None:
-        parser.error(f"--bfm {args.bfm}: the checkpoint has no inference buffer to draw goal states from")
+        parser.error(f"--bfm {args.bfm}: the goal latents project(B(g)) need FB's backward network B; this checkpoint holds a {type(bfm).__name__}")
+    if bfm.inference_buffer is None or len(bfm.inference_buffer) < args.goals:
+        held = 0 if bfm.inference_buffer is None else len(bfm.inference_buffer)
+        parser.error(f"--bfm {args.bfm}: its inference buffer holds {held} states, fewer than --goals={args.goals}")
     domain = bfm.domain
     if domain not in TASKS:
         parser.error(f"--bfm {args.bfm}: its config.json names domain {domain!r}, not one of {sorted(TASKS)}")

@@ -168,7 +168,6 @@ def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
     assert perturbed_cells[6].strip() == "0%"
 
 
-
 def test_goal_latents_of_the_start_room_reach_its_target():
     """project(B(g)) for the best-rewarded buffer states of reach_top_left is the shipped
     model's own goal policy for that room: from the task's starts, in that room, it reaches."""
@@ -183,7 +182,7 @@ def test_goal_latents_of_the_start_room_reach_its_target():
 def test_goal_latents_refuses_a_model_without_goal_latents(capsys):
     with pytest.raises(SystemExit):
         load_benchmark("goal_latents").main(["--bfm", "pointmass_maze_hilp"])
-    assert "goal latents project(B(g)) are FB's" in capsys.readouterr().err
+    assert "need FB's backward network B; this checkpoint holds a HILPModel" in capsys.readouterr().err
 
 
 def test_ab_compare_refuses_a_folder_that_is_not_a_checkout(tmp_path, capsys):

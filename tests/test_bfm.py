@@ -291,3 +291,32 @@ def test_state_only_parts_reproduce_act_and_q_value(kind):
                 model.q_value_from_latent_part(model.successor_latent_part(obs, latent), obs, action, w),
                 (model.successor_features(obs, action, latent) * w).sum(-1),
             )
+
+
+def test_ensemble_layer_norm_applies_each_members_affine_parameters():
+    """One layer_norm per member with its own weight and bias: the same as normalising and then
+    scaling and shifting member by member, values and gradients."""
+    from sb3_latent.bfm.nn import EnsembleLayerNorm
+
+    torch.manual_seed(0)
+    norm = EnsembleLayerNorm(2, 16)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    x = torch.randn(2, 8, 16, requires_grad=True)
+    literal = torch.nn.functional.layer_norm(x, (16,)) * norm.weight + norm.bias
+    out = norm(x)
+    torch.testing.assert_close(out, literal)
+    upstream = torch.randn_like(out)
+    grads = torch.autograd.grad(out, (x, norm.weight, norm.bias), upstream)
+    for grad, literal_grad in zip(grads, torch.autograd.grad(literal, (x, norm.weight, norm.bias), upstream)):
+        torch.testing.assert_close(grad, literal_grad)
+
+
+def test_q_value_takes_one_reward_vector_for_the_batch():
+    model = make_model()
+    obs = torch.as_tensor(random_transitions(4)[0])
+    action = torch.zeros(4, ACTION_DIM)
+    z = model.sample_z(1)[0]
+    with pytest.raises(ValueError, match=r"reward_weights has shape \(4, 8\): expected one vector of shape \(8,\)"):
+        model.q_value(obs, action, z, torch.zeros(4, 8))

@@ -104,7 +104,7 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
     obs = torch.as_tensor(np.stack([model.observation_space.sample() for _ in range(16)]))
     action = torch.rand(16, 2) * 2 - 1
     with torch.no_grad():
-        expected = bfm.q_value(obs, action, model.policy.z_r, model.policy.w_r)
+        expected = (bfm.successor_features(obs, action, model.policy.z_r) * model.policy.w_r).sum(-1)
         torch.testing.assert_close(model.policy.base_q(obs, action).squeeze(-1), expected)
         # The critic of eq. (3): base + residual.
         residual = model.critic(obs, action)[0]

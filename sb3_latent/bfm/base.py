@@ -193,18 +193,26 @@ class BaseBFM(nn.Module, abc.ABC):
 
     def q_value(self, obs: TensorLike, action: TensorLike, z: TensorLike, reward_weights: TensorLike) -> torch.Tensor:
         """``psi(s, a, z)^T w_r``, shape ``[batch]``: the model's estimate of Q^{pi_z}_r (uses w_r,
-        never z_r). psi is the mean of the successor network's heads (every model here), and
-        the dot product is taken inside the network's output layer
+        never z_r). ``reward_weights`` is one ``[d]`` vector for the batch. psi is the mean of
+        the successor network's heads, as :meth:`successor_features` of every model here
+        returns it (a model that defines psi otherwise must override this too), and the dot
+        product is taken inside the network's output layer
         (:meth:`~sb3_latent.bfm.nn.ForwardNetwork.value`): same number, fewer FLOPs."""
         obs, z = self._obs_and_z(obs, z)
-        return self.successor_network.value(obs, self._as_tensor(action), z, self._as_tensor(reward_weights)).mean(0).squeeze(-1)
+        return self.successor_network.value(obs, self._as_tensor(action), z, self._reward_weights(reward_weights)).mean(0).squeeze(-1)
+
+    def _reward_weights(self, reward_weights: TensorLike) -> torch.Tensor:
+        w = self._as_tensor(reward_weights)
+        if w.shape != (self.z_dim,):
+            raise ValueError(f"reward_weights has shape {tuple(w.shape)}: expected one vector of shape ({self.z_dim},) for the batch")
+        return w
 
     def q_value_from_latent_part(
         self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike, reward_weights: TensorLike
     ) -> torch.Tensor:
         """``q_value(obs, action, z, reward_weights)`` from ``successor_latent_part(obs, z)``, shape ``[batch]``."""
         network, obs = self.successor_network, self._as_tensor(obs)
-        return network.value_from_latent_part(latent_part, obs, self._as_tensor(action), self._as_tensor(reward_weights)).mean(0).squeeze(-1)
+        return network.value_from_latent_part(latent_part, obs, self._as_tensor(action), self._reward_weights(reward_weights)).mean(0).squeeze(-1)
 
     def set_inference_buffer(self, buffer: InferenceBuffer) -> None:
         """Attach the states used for reward inference (kept in the checkpoint)."""

@@ -159,10 +159,12 @@ def fb_loss_terms(
     sum_ij (M_ij - T_ij)^2 = <F^T F, B^T B> - 2 <F, T B> + ||T||^2 (d x d Gram matrices and
     one [n, n] x [n, d] product, shared by the heads), and the diagonal pairs are row-wise
     dot products. Same value and gradients as the n x n form, up to rounding, with about half
-    its FLOPs and none of its passes over [heads, n, n] tensors. Rounding: the value is a
-    difference of terms of the size of ||M||^2, so when the TD residual is tiny against M it
-    keeps fewer digits (a 4e-4 relative error in fp32 for a loss 2e-4 of the mean M_ij^2); the
-    gradients stay as accurate as the n x n form's (about 1e-6 relative in fp32).
+    its FLOPs and none of its passes over [heads, n, n] tensors. Rounding: the off-diagonal
+    term is a difference of terms of the size of ||M||^2, so it keeps fewer digits when the TD
+    residual is small against M. Measured against float64 in fp32, with a loss 2e-4 of the
+    mean M_ij^2: value 4e-4 relative error, gradient about 7e-5 (the n x n form: 1e-6 and
+    1e-5), far below the minibatch noise; with a loss 1e-8 of it (or bf16 autocast) the logged
+    value can even come out negative. Both forms lose accuracy with bf16 matmuls.
 
     :param forward: ``[heads, n, d]``.
     :param backward: ``[n, d]``.
