@@ -38,6 +38,8 @@ assert pathlib.Path(sb3_latent.__file__).resolve().is_relative_to(pathlib.Path(s
 torch.set_num_threads(1)
 """
 
+# The workloads run against any checkout, older ones included, so they spell out their configs
+# (the fb one is pretrain_speed.py's comparison config) instead of importing them from a script.
 WORKLOADS = {
     "fb": PROLOGUE
     + r"""

@@ -90,3 +90,22 @@ def test_gram_forms_of_the_losses_match_the_n_by_n_forms():
                     assert grad_b is None
                 else:
                     torch.testing.assert_close(grad_a, grad_b)
+
+
+def test_gram_form_gradients_stay_accurate_in_fp32_when_the_td_residual_is_small():
+    """The Gram form subtracts terms of the size of ||M||^2: near the fixed point (target close
+    to M) its fp32 gradients must still match float64 to well under the minibatch noise."""
+    torch.manual_seed(0)
+    n, d = 512, 50
+    backward = torch.nn.functional.normalize(torch.randn(n, d, dtype=torch.float64), dim=-1) * d**0.5
+    forward = 3 * torch.randn(1, n, d, dtype=torch.float64).expand(2, n, d) + 1e-3 * torch.randn(2, n, d, dtype=torch.float64)
+    target_m = (forward[0] + 0.03 * torch.randn(n, d, dtype=torch.float64)) @ backward.T
+    discount = torch.ones(n, dtype=torch.float64)
+
+    def offdiag_gradients(dtype):
+        f, b = forward.to(dtype).clone().requires_grad_(), backward.to(dtype).clone().requires_grad_()
+        offdiag, _ = fb_loss_terms(f, b, target_m.to(dtype), discount.to(dtype))
+        return [g.double() for g in torch.autograd.grad(offdiag, (f, b))]
+
+    for exact, fp32 in zip(offdiag_gradients(torch.float64), offdiag_gradients(torch.float32)):
+        assert ((fp32 - exact).norm() / exact.norm()).item() < 1e-3

@@ -160,11 +160,10 @@ def fb_loss_terms(
     one [n, n] x [n, d] product, shared by the heads), and the diagonal pairs are row-wise
     dot products. Same value and gradients as the n x n form, up to rounding, with about half
     its FLOPs and none of its passes over [heads, n, n] tensors. Rounding: the off-diagonal
-    term is a difference of terms of the size of ||M||^2, so it keeps fewer digits when the TD
-    residual is small against M. Measured against float64 in fp32, with a loss 2e-4 of the
-    mean M_ij^2: value 4e-4 relative error, gradient about 7e-5 (the n x n form: 1e-6 and
-    1e-5), far below the minibatch noise; with a loss 1e-8 of it (or bf16 autocast) the logged
-    value can even come out negative. Both forms lose accuracy with bf16 matmuls.
+    term is a difference of terms of the size of ||M||^2, so it keeps fewer digits than the
+    n x n form when the TD residual is small against M; its logged value can then even come
+    out slightly negative. ``tests/test_fb_tabular.py`` bounds the fp32 gradient error against
+    float64 in that regime.
 
     :param forward: ``[heads, n, d]``.
     :param backward: ``[n, d]``.
