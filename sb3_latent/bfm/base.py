@@ -120,6 +120,10 @@ class BaseBFM(nn.Module, abc.ABC):
         self.domain = domain
         self.preset = preset
         self.inference_buffer: InferenceBuffer | None = None
+        # A zero-size buffer that follows .to(): the device is read at every call that turns an
+        # input into a tensor, and next(self.parameters()) walks the module tree each time.
+        # Not persistent, so neither checkpoints nor state_dict see it.
+        self.register_buffer("_device_anchor", torch.empty(0), persistent=False)
 
     @property
     def z_dim(self) -> int:
@@ -127,7 +131,7 @@ class BaseBFM(nn.Module, abc.ABC):
 
     @property
     def device(self) -> torch.device:
-        return next(self.parameters()).device
+        return self._device_anchor.device
 
     def _as_tensor(self, x: TensorLike) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32, device=self.device)

@@ -14,7 +14,7 @@ import torch
 
 from sb3_latent.bfm.base import BaseBFM, TensorLike, register_bfm
 from sb3_latent.bfm.buffer import TransitionBatch
-from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, project_to_sphere, soft_update
+from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
 
 
@@ -237,6 +237,7 @@ class FBTrainer(BaseTrainer):
         self.actor_optimizer = torch.optim.Adam(model.actor.parameters(), lr=config.lr_actor, **self.adam_kwargs())
         self._fb_losses = self.maybe_compile(self._fb_losses_eager)
         self._actor_loss = self.maybe_compile(self._actor_loss_eager)
+        self._soft_update = SoftUpdate((self.target_forward, model.forward_net), (self.target_backward, model.backward_net))
 
     def target_modules(self) -> dict[str, torch.nn.Module]:
         return {"target_forward": self.target_forward, "target_backward": self.target_backward}
@@ -293,8 +294,7 @@ class FBTrainer(BaseTrainer):
         self.actor_optimizer.step()
         model.forward_net.requires_grad_(True)
 
-        soft_update(self.target_forward, model.forward_net, config.tau)
-        soft_update(self.target_backward, model.backward_net, config.tau)
+        self._soft_update(config.tau)
         self.after_update()
         return {
             "fb_loss": fb_loss.item(),

@@ -208,7 +208,19 @@ class FeatureNetwork(nn.Module):
         return project_to_sphere(out) if self.normalize else out
 
 
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """Polyak averaging ``target <- (1 - tau) target + tau source`` in one fused call."""
-    with torch.no_grad():
-        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+class SoftUpdate:
+    """Polyak averaging ``target <- (1 - tau) target + tau source`` of module pairs, in one fused
+    call. The parameter lists are gathered once (``parameters()`` walks the module tree at every
+    call); the parameters themselves are updated in place by training, Polyak averaging and
+    ``load_state_dict``, so the lists stay valid.
+
+    :param pairs: ``(target, source)`` modules with the same architecture.
+    """
+
+    def __init__(self, *pairs: tuple[nn.Module, nn.Module]) -> None:
+        self.targets = [p for target, _ in pairs for p in target.parameters()]
+        self.sources = [p for _, source in pairs for p in source.parameters()]
+
+    def __call__(self, tau: float) -> None:
+        with torch.no_grad():
+            torch._foreach_lerp_(self.targets, self.sources, tau)

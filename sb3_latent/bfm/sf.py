@@ -20,7 +20,7 @@ import torch
 
 from sb3_latent.bfm.base import BaseBFM, TensorLike
 from sb3_latent.bfm.buffer import TransitionBatch
-from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, project_to_sphere, soft_update
+from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
 
 
@@ -158,6 +158,8 @@ class SFTrainer(BaseTrainer):
         self._feature_losses = self.maybe_compile(self.feature_losses)
         self._sf_loss = self.maybe_compile(self._sf_loss_eager)
         self._actor_loss = self.maybe_compile(self._actor_loss_eager)
+        self._feature_soft_update = SoftUpdate(*self.feature_targets())
+        self._sf_soft_update = SoftUpdate((self.target_sf, model.sf_net))
 
     # -- what a feature-learning method provides ---------------------------------------------
     def feature_param_groups(self) -> list[dict]:
@@ -200,8 +202,7 @@ class SFTrainer(BaseTrainer):
             self.feature_optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             self.feature_optimizer.step()
-            for target, online in self.feature_targets():
-                soft_update(target, online, config.feature_tau)
+            self._feature_soft_update(config.feature_tau)
             logs.update({name: value.item() for name, value in losses.items() if name != "loss"})
         if not in_feature_phase:
             logs.update(self._sf_step(batch))
@@ -253,5 +254,5 @@ class SFTrainer(BaseTrainer):
         self.actor_optimizer.step()
         model.sf_net.requires_grad_(True)
 
-        soft_update(self.target_sf, model.sf_net, config.tau)
+        self._sf_soft_update(config.tau)
         return {"sf_loss": sf_loss.item(), "actor_loss": actor_loss.item(), "q": q.item()}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 import copy
+import functools
 
 import torch
 
@@ -81,9 +82,17 @@ class BaseTrainer(abc.ABC):
         if self.ema_model is not None:
             decay = min(self.model.config.weight_ema, (1 + self.num_updates) / (10 + self.num_updates))
             with torch.no_grad():
-                ema_state, state = self.ema_model.state_dict(), self.model.state_dict()
-                floats = [k for k, v in state.items() if v.is_floating_point()]
-                torch._foreach_lerp_([ema_state[k] for k in floats], [state[k] for k in floats], 1.0 - decay)
+                torch._foreach_lerp_(*self._ema_tensors, 1.0 - decay)
+
+    @functools.cached_property
+    def _ema_tensors(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The floating-point tensors of the weight average and of the model, in matching order.
+        Built once: ``state_dict`` walks every module, and its tensors share storage with the
+        parameters and buffers, which training and ``load_state_dict`` update in place."""
+        assert self.ema_model is not None
+        ema_state, state = self.ema_model.state_dict(), self.model.state_dict()
+        floats = [k for k, v in state.items() if v.is_floating_point()]
+        return [ema_state[k] for k in floats], [state[k] for k in floats]
 
     def export_model(self) -> BaseBFM:
         """The frozen model to save: the weight average if one is kept, else the current weights."""

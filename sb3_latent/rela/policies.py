@@ -20,7 +20,7 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.bfm.nn import ActorNetwork, project_to_sphere
+from sb3_latent.bfm.nn import ActorNetwork, SoftUpdate, project_to_sphere
 
 #: Residual critic of ReLA (paper appendix, "Algorithm Implementation": 2 layers of 64).
 RESIDUAL_CRITIC_ARCH = [64, 64]
@@ -227,6 +227,9 @@ class ResidualLatentPolicy(BasePolicy):
         self.critic_target = self._make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
+        # Gathered once: the Polyak step and the actor step's requires_grad switches run at every update.
+        self.critic_parameters = list(self.critic.parameters())
+        self.critic_soft_update = SoftUpdate((self.critic_target, self.critic))
         self.actor.optimizer = self.optimizer_class(self.actor.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 

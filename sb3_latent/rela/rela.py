@@ -39,7 +39,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_latent.bfm.base import BaseBFM, load_bfm
-from sb3_latent.bfm.nn import project_to_cap, soft_update
+from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.pretrained import default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
@@ -440,11 +440,11 @@ class ReLA(BFMAdaptationMixin, TD3):
         """Backward and step, unless the loss or a gradient is NaN/inf: then count it, drop the
         gradients and leave the parameters (and the optimiser state) untouched."""
         optimizer.zero_grad()
-        finite = bool(th.isfinite(loss))
-        if finite:
-            loss.backward()
-            grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
-            finite = bool(th.isfinite(th.stack(th._foreach_norm(grads))).all()) if grads else True
+        loss.backward()
+        # One check (and one sync) for the loss and every gradient: a NaN/inf loss gives
+        # non-finite gradients or is caught itself.
+        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        finite = bool(th.isfinite(th.stack([loss.detach(), *th._foreach_norm(grads)])).all())
         if not finite:
             optimizer.zero_grad()
             self._nonfinite_skips[name] += 1
@@ -457,7 +457,6 @@ class ReLA(BFMAdaptationMixin, TD3):
         policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         actor_losses, critic_losses = [], []
-        critic_params = list(self.critic.parameters())
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
@@ -498,13 +497,13 @@ class ReLA(BFMAdaptationMixin, TD3):
 
             if actor_step:
                 # The actor's backward only needs d/da: no gradient for the critic's weights.
-                for param in critic_params:
+                for param in policy.critic_parameters:
                     param.requires_grad_(False)
                 q = self.critic.q1_forward(data.next_observations, next_actions)
                 if next_base is not None:
                     q = q + next_base
                 actor_loss = -q.mean()
-                for param in critic_params:
+                for param in policy.critic_parameters:
                     param.requires_grad_(True)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
@@ -513,7 +512,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                             self.actor.z.copy_(project_to_cap(self.actor.z, policy.z_r, self.trust_region_min_cos))
                     actor_losses.append(actor_loss.item())
             if delayed_step:
-                soft_update(self.critic_target, self.critic, self.tau)
+                policy.critic_soft_update(self.tau)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if actor_losses:
