@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -17,7 +16,7 @@ import numpy as np
 import torch
 
 from sb3_latent.bfm.base import BaseBFM, load_bfm
-from sb3_latent.bfm.pretrained import default_pretrained_name, pretrained_path
+from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, pretrained_path
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs import DMCTaskEnv, env_id, parse_env_id
 
@@ -60,8 +59,8 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
     zero-shot latent ``z_r = project(w_r)`` (DESIGN.md, "Two vectors").
 
     :param task_env: a task env, or its id (e.g. ``"sb3_latent/pointmass_maze-reach_top_left-v0"``).
-    :param bfm: a BFM, the path of a checkpoint folder, or ``None`` for the model shipped for
-        the task's domain.
+    :param bfm: a BFM, the path of a checkpoint folder, the name of a shipped model (e.g.
+        ``"pointmass_maze_hilp"``), or ``None`` for the default shipped model of the task's domain.
     :param action_noise: std of the Gaussian noise added to the executed env action.
     :param seed: seeds the action noise and the first reset of the task env.
     """
@@ -85,8 +84,8 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         #: The checkpoint folder the BFM was loaded from (``None`` for a BFM passed as an object).
         self.bfm_path: str | None = None
         if isinstance(bfm, (str, os.PathLike)):
-            self.bfm_path = str(Path(bfm))
-            bfm = load_bfm(bfm)
+            self.bfm_path = str(bfm_folder(bfm))
+            bfm = load_bfm(self.bfm_path)
         self.bfm = bfm
         source = self.bfm_path or type(bfm).__name__
         if bfm.domain is not None and bfm.domain != domain:

@@ -7,7 +7,7 @@ from stable_baselines3 import TD3
 
 import sb3_latent  # noqa: F401
 from sb3_latent import BFMLatentEnv
-from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, infer_task_z, task_reward_weights
+from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, InferenceBuffer, infer_task_z, task_reward_weights
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.latent_env import latent_env_id
 
@@ -124,6 +124,19 @@ def test_shipped_model_is_the_default():
     assert env.unwrapped.bfm.z_dim == env.action_space.shape[0]
     env.reset(seed=0)
     env.step(env.unwrapped.z_r_action)
+
+
+@pytest.mark.skipif(not (PRETRAINED_DIR / "pointmass_maze_hilp" / "config.json").is_file(), reason="needs the shipped HILP model")
+def test_a_shipped_model_by_name(tmp_path, monkeypatch):
+    """bfm= takes a shipped model's name; a folder of that name in the working directory wins."""
+    env = gym.make(LATENT, bfm="pointmass_maze_hilp")
+    assert env.unwrapped.bfm.kind == "hilp"
+    assert env.unwrapped.bfm_path == str(PRETRAINED_DIR / "pointmass_maze_hilp")
+    monkeypatch.chdir(tmp_path)
+    small_fb().save(tmp_path / "pointmass_maze_hilp")
+    assert gym.make(LATENT, bfm="pointmass_maze_hilp").unwrapped.bfm.kind == "fb"
+    with pytest.raises(CheckpointError, match="no_such_model"):
+        gym.make(LATENT, bfm="no_such_model")
 
 
 def test_clear_errors(bfm_path, tmp_path):

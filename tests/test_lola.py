@@ -142,6 +142,24 @@ def test_save_load_round_trip(env, tmp_path):
     assert loaded.num_timesteps == 120
 
 
+def test_another_bfm_is_refused(env, tmp_path):
+    """A saved mean latent belongs to one BFM's latent space: loading it, or setting an env,
+    on another model fails with a clear error, and set_env leaves the model as it was."""
+    model = LoLA("BFMPolicy", env, seed=0, **TINY)
+    model.save(tmp_path / "lola")
+    other_path = tmp_path / "other_bfm"
+    small_fb(seed=1).save(other_path)
+    other_env = gym.make(LATENT, bfm=other_path)
+    with pytest.raises(ValueError, match="not the one this model was adapted on"):
+        LoLA.load(tmp_path / "lola", env=other_env)
+    before = model.env
+    with pytest.raises(ValueError, match="not the one this model was adapted on"):
+        model.set_env(other_env)
+    assert model.env is before
+    model.set_env(gym.make(LATENT, bfm=env.unwrapped.bfm_path))  # the same weights, another env: fine
+    model.learn(40)
+
+
 def test_non_finite_returns_skip_the_step(env, tmp_path):
     model = LoLA("BFMPolicy", env, seed=0, **TINY)
     model.set_logger(configure(str(tmp_path), ["csv"]))

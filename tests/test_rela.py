@@ -9,7 +9,8 @@ import torch
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, task_reward_weights
-from sb3_latent.rela import ReLA, bfm_fingerprint
+from sb3_latent.bfm import bfm_fingerprint
+from sb3_latent.rela import ReLA
 
 ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
 TINY = FBConfig(z_dim=8, hidden_dim=32, embedding_dim=16, backward_hidden_dim=32)

@@ -38,7 +38,7 @@ class TD3Init(BFMAdaptationMixin, TD3):
 
     :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.rela.policies.ZeroShotTD3Policy`).
     :param env: task env / id / VecEnv, or a BFMLatentEnv / latent id (its task env is used).
-    :param bfm: the frozen BFM (model, checkpoint folder, or None for the latent env's or the shipped one).
+    :param bfm: the frozen BFM (model, checkpoint folder, shipped model's name, or None for the latent env's or the default shipped one).
     :param warm_start_steps: steps collected by the frozen initial policy before any update
         (WSRL); replaces SB3's uniform-random ``learning_starts``.
     :param z_init: ``"zero_shot"`` (I: z = z_r) or ``"random"`` (the BFM actor at a random latent).

@@ -1,6 +1,6 @@
 """Behavioral foundation models: the shared interface, FB, HILP, PSM, checkpoints."""
 
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, load_bfm
+from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, bfm_fingerprint, load_bfm
 from sb3_latent.bfm.buffer import OfflineReplay, TransitionBatch
 from sb3_latent.bfm.fb import FBConfig, FBModel, FBTrainer
 from sb3_latent.bfm.pretrained import load_pretrained
@@ -23,6 +23,7 @@ __all__ = [
     "PSMModel",
     "PSMTrainer",
     "TransitionBatch",
+    "bfm_fingerprint",
     "evaluate_latents",
     "infer_task_z",
     "load_bfm",

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -277,6 +278,16 @@ class BaseBFM(nn.Module, abc.ABC):
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> BaseBFM:
         """Load a checkpoint folder; called on a subclass, the checkpoint must be of that kind."""
         return load_bfm(path, device=device, expected_kind=None if cls is BaseBFM else cls.kind)
+
+
+def bfm_fingerprint(bfm: BaseBFM) -> str:
+    """SHA-256 of the model's weights (its ``state_dict``): identifies the frozen BFM a saved
+    adaptation run (ReLA, LoLA, the TD3 baselines) belongs to, without copying its weights."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(bfm.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _is_checkpoint_file(path: Path) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import torch
@@ -26,6 +27,16 @@ def pretrained_path(name: str) -> Path:
 def load_pretrained(name: str = "pointmass_maze_fb", device: str | torch.device = "cpu") -> BaseBFM:
     """Load a shipped model by name, e.g. ``load_pretrained("pointmass_maze_fb")``."""
     return load_bfm(pretrained_path(name), device=device)
+
+
+def bfm_folder(source: str | os.PathLike) -> Path:
+    """The checkpoint folder a BFM argument names: ``source`` itself if it exists, else the
+    shipped model of that name (``"pointmass_maze_hilp"``). A path that is neither is returned
+    as is, for :func:`~sb3_latent.bfm.load_bfm` to report."""
+    path = Path(source)
+    if not path.exists() and (PRETRAINED_DIR / path.name / "config.json").is_file() and path.name == str(source):
+        return PRETRAINED_DIR / path.name
+    return path
 
 
 def default_pretrained_name(domain: str) -> str:

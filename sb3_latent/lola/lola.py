@@ -13,12 +13,12 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
-from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.base import BaseBFM, bfm_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
 from sb3_latent.latent_env import BFMLatentEnv
@@ -246,6 +246,8 @@ class LoLA(BaseAlgorithm):
         self.z_init = z_init
         self.buffer_size = buffer_size
         self.skipped_updates = 0
+        #: SHA-256 of the BFM's weights (saved with the model, checked against the env's BFM on load).
+        self.bfm_fingerprint: str | None = None
         self._task: _Task | None = None
         if _init_setup_model:
             self._setup_model()
@@ -261,11 +263,24 @@ class LoLA(BaseAlgorithm):
             task = self._task
             self.policy.set_mean(task.z_r if self.z_init == "zero_shot" else task.bfm.sample_z(1)[0])
 
-    def _setup_task(self) -> None:
-        """Read the BFM, w_r and z_r from the latent env and build the batch of rollout envs."""
-        latent_env = self.env.get_attr("unwrapped", indices=0)[0]
+    def _latent_env(self, env: GymEnv) -> BFMLatentEnv:
+        """The BFMLatentEnv behind ``env`` (a VecEnv), checked against the BFM this model was
+        adapted on, if any: a latent z means nothing on another model's latent space."""
+        latent_env = env.get_attr("unwrapped", indices=0)[0]
         if not isinstance(latent_env, BFMLatentEnv):
             raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
+        fingerprint = bfm_fingerprint(latent_env.bfm)
+        if self.bfm_fingerprint is not None and fingerprint != self.bfm_fingerprint:
+            raise ValueError(
+                f"the env's BFM (source {latent_env.bfm_path or type(latent_env.bfm).__name__}) is not the one this model was "
+                f"adapted on: weights fingerprint {fingerprint[:12]}... != saved {self.bfm_fingerprint[:12]}..."
+            )
+        self.bfm_fingerprint = fingerprint
+        return latent_env
+
+    def _setup_task(self) -> None:
+        """Read the BFM, w_r and z_r from the latent env and build the batch of rollout envs."""
+        latent_env = self._latent_env(self.env)
         spec_kwargs = latent_env.task_env.spec.kwargs if latent_env.task_env.spec is not None else {}
         task_kwargs = {k: v for k, v in spec_kwargs.items() if k not in _NON_TASK_KWARGS}
         rollout_env = gym.make_vec(latent_env.task_id, num_envs=self.n_trajectories, **task_kwargs)
@@ -294,6 +309,9 @@ class LoLA(BaseAlgorithm):
         )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``; an env on another BFM than the model's is refused before anything changes."""
+        env = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
+        self._latent_env(env)
         super().set_env(env, force_reset=force_reset)
         self._setup_task()
 

@@ -1,7 +1,7 @@
 """ReLA: Residual Latent Adaptation (paper Section 3.1), a subclass of SB3's TD3."""
 
 from sb3_latent.rela.policies import BFMActor, LatentActor, ResidualLatentPolicy, ZeroShotTD3Policy
-from sb3_latent.rela.rela import BFMAdaptationMixin, ReLA, bfm_fingerprint, split_env
+from sb3_latent.rela.rela import BFMAdaptationMixin, ReLA, split_env
 
 __all__ = [
     "BFMActor",
@@ -10,6 +10,5 @@ __all__ = [
     "ReLA",
     "ResidualLatentPolicy",
     "ZeroShotTD3Policy",
-    "bfm_fingerprint",
     "split_env",
 ]

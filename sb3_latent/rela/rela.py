@@ -21,7 +21,6 @@ built in memory or moved elsewhere. A BFM whose weights do not match the fingerp
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import pathlib
@@ -38,9 +37,9 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
-from sb3_latent.bfm.base import BaseBFM, load_bfm
+from sb3_latent.bfm.base import BaseBFM, bfm_fingerprint, load_bfm
 from sb3_latent.bfm.nn import project_to_cap
-from sb3_latent.bfm.pretrained import default_pretrained_name, load_pretrained
+from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv
@@ -79,15 +78,6 @@ def split_env(env: GymEnv | str | None) -> tuple[GymEnv | str | None, BaseBFM | 
     if latent is None:
         return env, None, None
     return latent.task_env, latent.bfm, latent
-
-
-def bfm_fingerprint(bfm: BaseBFM) -> str:
-    """SHA-256 of the model's weights: identifies the frozen BFM a saved model was adapted on."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(bfm.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
 
 
 def _task_id(env: GymEnv | str) -> str:
@@ -149,15 +139,15 @@ class BFMAdaptationMixin:
         self._zero_shot = (z_r, w_r)
 
     def _resolve_bfm(self, domain: str | None = None) -> BaseBFM:
-        """Turn ``self.bfm`` (object, path, or None) into the frozen model; on load, check it
+        """Turn ``self.bfm`` (object, path, shipped name, or None) into the frozen model; on load, check it
         against the saved fingerprint."""
         bfm = self.bfm
         if isinstance(bfm, (str, os.PathLike)):
             self.bfm_source = str(bfm)
-            bfm = load_bfm(bfm)
+            bfm = load_bfm(bfm_folder(bfm))
         elif bfm is None:
             if self.bfm_source is not None:
-                bfm = load_bfm(self.bfm_source) if pathlib.Path(self.bfm_source).is_dir() else load_pretrained(self.bfm_source)
+                bfm = load_bfm(bfm_folder(self.bfm_source))
             elif domain is not None:
                 self.bfm_source = default_pretrained_name(domain)
                 bfm = load_pretrained(self.bfm_source)
@@ -167,7 +157,7 @@ class BFMAdaptationMixin:
                     "pass it to load(..., bfm=...), or a BFMLatentEnv as env"
                 )
         if not isinstance(bfm, BaseBFM):
-            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder or None, got {type(bfm).__name__}")
+            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
         bfm.eval().requires_grad_(False)
         fingerprint = bfm_fingerprint(bfm)
         if self.bfm_fingerprint is not None and fingerprint != self.bfm_fingerprint:
@@ -276,8 +266,9 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.rela.policies.ResidualLatentPolicy`).
     :param env: the task env (or id, or VecEnv), or a BFMLatentEnv / latent id (see the module docstring).
-    :param bfm: the frozen BFM: a model, a checkpoint folder, or None (the latent env's model,
-        else the shipped model of the task's domain). Frozen in place (``requires_grad_(False)``).
+    :param bfm: the frozen BFM: a model, a checkpoint folder, a shipped model's name (e.g.
+        ``"pointmass_maze_hilp"``), or None (the latent env's model, else the default shipped
+        model of the task's domain). Frozen in place (``requires_grad_(False)``).
     :param learning_rate: Adam learning rate of z (or the actor) and of the critic (paper: 1e-4).
     :param buffer_size: replay buffer size.
     :param warm_start_steps: steps collected by the frozen zero-shot policy before any update
