@@ -1,4 +1,4 @@
-"""The latent env: a task env whose action is the latent z of a frozen BFM (DESIGN.md, "Latent env").
+"""The latent env: a task env whose action is the latent z of a frozen BFM (README.md, "Latent env").
 
 One step of :class:`BFMLatentEnv` runs the BFM policy pi_z for one step of the task env, so
 any SB3 algorithm with a Box action space searches the latent space directly (TD3 on this env
@@ -56,7 +56,7 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
 
     At construction the task reward is relabelled over the BFM's inference buffer to give
     the reward weights ``w_r`` (regression scale, for value estimates ``psi^T w_r``) and the
-    zero-shot latent ``z_r = project(w_r)`` (DESIGN.md, "Two vectors").
+    zero-shot latent ``z_r = project(w_r)`` (README.md, "Two vectors").
 
     :param task_env: a task env, or its id (e.g. ``"sb3_latent/pointmass_maze-reach_top_left-v0"``).
     :param bfm: a BFM, the path of a checkpoint folder, the name of a shipped model (e.g.

@@ -1,8 +1,9 @@
 """rl-zoo3 integration: our algorithms in the zoo's tables, optuna samplers, default configs.
 
 ``python -m sb3_latent.train`` and ``python -m sb3_latent.enjoy`` are ``rl_zoo3 train`` and
-``rl_zoo3 enjoy`` with these additions and ``zoo_hyperparams/<algo>.yml`` as the default
-``--conf-file``; every other flag is the zoo's.
+``rl_zoo3 enjoy`` with these additions; ``train`` also gets ``zoo_hyperparams/<algo>.yml`` as
+its default ``--conf-file`` (``enjoy`` reads the config saved with the run). Every other flag
+is the zoo's. Every algorithm has an optuna sampler for ``-optimize``.
 """
 
 from __future__ import annotations
@@ -35,6 +36,15 @@ def sample_rela_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
         "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 4, 8]),
         "policy_delay": trial.suggest_categorical("policy_delay", [1, 4]),
         "warm_start_steps": trial.suggest_categorical("warm_start_steps", [0, 5000]),
+    }
+
+
+def sample_td3_baseline_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """The action-space TD3 baselines (TD3(I), WSRL): the same UTD and actor-update sweep as
+    ReLA's (their warm start is what tells them apart, so it is not swept)."""
+    return {
+        "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 4, 8]),
+        "policy_delay": trial.suggest_categorical("policy_delay", [1, 4]),
     }
 
 
@@ -71,6 +81,8 @@ SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
     "rela": sample_rela_params,
     "rela_a": sample_rela_params,
     "td3_warm_start_residual": sample_rela_params,
+    "td3_init": sample_td3_baseline_params,
+    "td3_warm_start": sample_td3_baseline_params,
 }
 
 
@@ -85,6 +97,9 @@ def register_zoo() -> None:
     for name, sampler in SAMPLERS.items():
         zoo_opt.HYPERPARAMS_SAMPLER[name] = sampler
         zoo_opt.HYPERPARAMS_CONVERTER[name] = _identity
+    # TD3-z is SB3's TD3 on a latent env: the zoo's own TD3 sweep.
+    zoo_opt.HYPERPARAMS_SAMPLER["td3_z"] = zoo_opt.HYPERPARAMS_SAMPLER["td3"]
+    zoo_opt.HYPERPARAMS_CONVERTER["td3_z"] = zoo_opt.HYPERPARAMS_CONVERTER["td3"]
 
 
 def _with_default_config(argv: list[str]) -> list[str]:
@@ -97,9 +112,14 @@ def _with_default_config(argv: list[str]) -> list[str]:
             algo = argv[i + 1]
         elif arg.startswith("--algo="):
             algo = arg.split("=", 1)[1]
-    config = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
-    if algo is None or not config.is_file():
+    if algo not in algorithms():
         return argv
+    config = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
+    if not config.is_file():
+        raise SystemExit(
+            f"{config} not found: the default configs live in the repository's zoo_hyperparams/, which only an "
+            "editable install (pip install -e .) keeps at hand; pass --conf-file <yml> otherwise"
+        )
     return [*argv, "--conf-file", str(config)]
 
 

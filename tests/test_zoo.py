@@ -50,6 +50,46 @@ def test_every_algorithm_has_a_yaml_whose_keys_it_accepts(algo):
     assert not unknown, f"{algo}.yml: {unknown} are not arguments of {algorithms()[algo].__name__}"
 
 
+def test_every_algorithm_has_an_optuna_sampler():
+    """``-optimize`` works for every algorithm: its sampler's output (passed to the constructor)
+    and its converter's output for a stored trial's params (``--trial-id``) are arguments it takes."""
+    import rl_zoo3.hyperparams_opt as zoo_opt
+
+    from sb3_latent.zoo import register_zoo
+
+    register_zoo()
+    for algo, cls in algorithms().items():
+        trial = _FirstChoiceTrial()
+        sampled = zoo_opt.HYPERPARAMS_SAMPLER[algo](trial, 2, 1, {"using_her_replay_buffer": False})
+        for params in (sampled, zoo_opt.HYPERPARAMS_CONVERTER[algo](trial.params)):
+            unknown = set(params) - ZOO_ONLY_KEYS - constructor_arguments(cls)
+            assert not unknown, f"{algo}'s sampler gives {unknown}, which {cls.__name__} does not take"
+
+
+class _FirstChoiceTrial:
+    """Stands in for an optuna trial: the first choice of each categorical, the low end of each
+    range; ``params`` records them, as a stored trial does."""
+
+    def __init__(self) -> None:
+        self.params: dict = {}
+
+    def _suggest(self, name, value):
+        self.params[name] = value
+        return value
+
+    def suggest_categorical(self, name, choices):
+        return self._suggest(name, choices[0])
+
+    def suggest_float(self, name, low, high, log=False):
+        return self._suggest(name, low)
+
+    def suggest_int(self, name, low, high, log=False):
+        return self._suggest(name, low)
+
+    def set_user_attr(self, key, value):
+        pass
+
+
 def test_train_and_enjoy_lola_through_the_zoo(bfm_path, tmp_path):
     bfm = f"bfm:'{bfm_path}'"
     tiny = ["n_trajectories:4", "n_latents_per_state:2", "lookahead_horizon:10"]

@@ -1,4 +1,4 @@
-"""The BFM interface (DESIGN.md, "Contracts") and the safe checkpoint format.
+"""The BFM interface (README.md, "Contracts") and the safe checkpoint format.
 
 A checkpoint is a folder:
 
@@ -52,7 +52,7 @@ class CheckpointError(ValueError):
 
 @dataclasses.dataclass
 class InferenceBuffer:
-    """Reward-free transitions kept with a model to infer task latents (DESIGN.md, "Two vectors").
+    """Reward-free transitions kept with a model to infer task latents (README.md, "Two vectors").
 
     Row ``i`` is the transition ``observation[i] --action[i]--> next_observation[i]`` whose
     resulting physics state is ``next_physics[i]``: relabelling ``(next_physics, action)`` with a

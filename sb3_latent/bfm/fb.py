@@ -204,7 +204,7 @@ def orthonormality_loss(backward: torch.Tensor) -> torch.Tensor:
 
 
 class FBTrainer(BaseTrainer):
-    """Losses and optimisers of FB (DESIGN.md, "The BFMs").
+    """Losses and optimisers of FB (README.md, "The BFMs").
 
     One :meth:`update` is the FB step (TD loss on the off-diagonal of F^T B plus the diagonal
     term, and B's orthonormality loss) followed by the TD3-style actor step that maximises

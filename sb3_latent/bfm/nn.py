@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 
 def project_to_sphere(x: torch.Tensor) -> torch.Tensor:
-    """Map vectors onto the sphere of radius sqrt(d) (the BFM latent space, DESIGN.md)."""
+    """Map vectors onto the sphere of radius sqrt(d) (the BFM latent space, README.md, "Two vectors")."""
     return math.sqrt(x.shape[-1]) * F.normalize(x, dim=-1)
 
 

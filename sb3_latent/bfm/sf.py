@@ -125,7 +125,7 @@ class SFModel(BaseBFM):
 
 
 class SFTrainer(BaseTrainer):
-    """Feature learning, successor features and the TD3 actor (DESIGN.md, "The BFMs").
+    """Feature learning, successor features and the TD3 actor (README.md, "The BFMs").
 
     One :meth:`update` is, depending on the phase (``feature_steps``, ``joint_features``), a
     step of the subclass's :meth:`feature_losses` and/or the successor-feature step: the

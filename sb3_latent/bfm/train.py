@@ -3,7 +3,7 @@
 Example (the shipped pointmass model's recipe is in ``sb3_latent/pretrained/pointmass_maze_fb/README.md``)::
 
     python -m sb3_latent.bfm.train --model fb --preset cpu --domain pointmass_maze \\
-        --dataset data/hold_uniform --steps 100000 --out runs/fb_pointmass
+        --dataset data/point_mass_maze/hold_uniform/buffer --steps 100000 --out runs/fb_pointmass
 
 The output folder gets ``checkpoint/`` (the exported model, loadable with
 :func:`sb3_latent.bfm.load_bfm`, plus ``trainer.safetensors`` to resume), TensorBoard and CSV
@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", choices=sorted(MODELS), default="fb")
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--domain", required=True, help="task domain of the data, e.g. pointmass_maze")
-    parser.add_argument("--dataset", required=True, nargs="+", help="ExoRL-format buffer folder(s) or dataset root(s)")
+    parser.add_argument("--dataset", required=True, nargs="+", help="ExoRL-format buffer folder(s) (the .../buffer folders of the episode files)")
     parser.add_argument("--steps", type=int, required=True, help="total gradient updates (a resumed run continues up to it)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")

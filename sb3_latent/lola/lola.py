@@ -1,4 +1,4 @@
-"""LoLA: Lookahead Latent Adaptation (paper Section 3.2, Algorithm "LoLA" in Appendix B)."""
+"""LoLA: Lookahead Latent Adaptation (paper Section 3.2, Algorithm 2 in Appendix B)."""
 
 from __future__ import annotations
 

@@ -152,7 +152,7 @@ class ResidualLatentPolicy(BasePolicy):
 
     Critic (paper eq. (3)): Q(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a; theta), k = 1, 2,
     where the base term uses the frozen successor features at the zero-shot latent z_r and the
-    reward weights w_r (DESIGN.md, "Two vectors": w_r, not z_r), and Q_res is a small twin
+    reward weights w_r (README.md, "Two vectors": w_r, not z_r), and Q_res is a small twin
     MLP with target copies. With ``residual_critic=False`` (no-R) the critic is a plain twin
     TD3 critic trained from scratch and :meth:`base_q` is not used.
 

@@ -271,8 +271,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         model of the task's domain). Frozen in place (``requires_grad_(False)``).
     :param learning_rate: Adam learning rate of z (or the actor) and of the critic (paper: 1e-4).
     :param buffer_size: replay buffer size.
-    :param warm_start_steps: steps collected by the frozen zero-shot policy before any update
-        (paper: 0 or 5000). Replaces SB3's ``learning_starts``: no uniform random actions.
+    :param warm_start_steps: steps collected by the frozen initial policy (pi_{z_r}, or pi_z at
+        the random start latent with ``z_init="random"``) before any update (paper: 0 or 5000).
+        Replaces SB3's ``learning_starts``: no uniform random actions.
     :param critic_warmup_steps: after the warm start, this many updates train the critic
         alone while z stays at its initial value, so the residual critic learns the zero-shot
         policy's own errors before the first z step (a candidate remedy for ReLA's early drop,
