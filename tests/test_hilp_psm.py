@@ -156,7 +156,7 @@ def test_trainer_resumes_exactly(trained, data):
 
 
 def test_codebook_policies_are_deterministic_and_distinct():
-    obs = torch.randn(6, OBS_DIM)
+    obs = torch.randn(6, OBS_DIM, generator=torch.Generator().manual_seed(0))
     seeds = torch.tensor([0, 0, 1, 2, 3, 65535])
     action = codebook_action(obs, seeds, ACTION_DIM)
     assert action.shape == (6, ACTION_DIM) and action.abs().max() < 1.0

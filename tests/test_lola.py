@@ -209,8 +209,38 @@ def test_ablations(env):
     learned.learn(40)
     assert not torch.equal(learned.policy.log_std.detach(), torch.zeros(8))
     fixed = LoLA("BFMPolicy", env, seed=0, policy_kwargs={"optimizer_class": torch.optim.SGD}, **TINY)
+    assert isinstance(fixed.policy.optimizer, torch.optim.SGD)
     fixed.learn(40)
     torch.testing.assert_close(fixed.policy.std, torch.full((8,), 0.5))
+
+
+@pytest.mark.parametrize("learn_std", [False, True])
+def test_update_is_a_gradient_ascent_step(env, learn_std):
+    """With SGD, one update is mu <- project(mu + lr * g_mu) and, if sigma is learned,
+    log sigma <- log sigma + lr * g_sigma, with (g_mu, g_sigma) the RLOO estimate: ascent on
+    the return, not descent."""
+    lr = 0.05
+    model = LoLA("BFMPolicy", env, seed=0, learning_rate=lr, policy_kwargs={"optimizer_class": torch.optim.SGD, "learn_std": learn_std}, **TINY)
+    policy = model.policy
+    mu, log_std = policy.mu.detach().clone(), policy.log_std.detach().clone()
+    latents = policy.sample_latents(2, 2)
+    returns = -(latents - 1.0).square().sum(-1)
+    grad_mean, grad_log_std = rloo_gradient(returns, latents, mu, log_std)
+    assert model.update_from_returns(latents, returns)
+    torch.testing.assert_close(policy.mu.detach(), project_to_sphere(mu + lr * grad_mean))
+    torch.testing.assert_close(policy.log_std.detach(), log_std + lr * grad_log_std if learn_std else log_std)
+
+
+def test_start_states_come_from_nu(env):
+    """reset_prob = 0: every start state after the first update is a visited state; reset_prob = 1: none is."""
+    for reset_prob in (0.0, 1.0):
+        model = LoLA("BFMPolicy", env, seed=0, reset_prob=reset_prob, **TINY)
+        model.learn(80)
+        visited = model._task.visited.states[: model._task.visited.size]
+        assert len(visited) > 0
+        starts = np.concatenate([model._sample_start_states(2) for _ in range(20)])
+        in_visited = (np.abs(starts[:, None, :] - visited[None]).max(-1) == 0).any(-1)
+        assert in_visited.all() if reset_prob == 0 else not in_visited.any()
 
 
 def test_clear_errors(env, monkeypatch):

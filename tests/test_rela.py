@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -113,6 +115,73 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
         predicted, _ = model.predict(obs.numpy(), deterministic=True)
     np.testing.assert_allclose(predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6)  # float32 rounding of two matmul paths
     assert residual.shape == (16, 1)
+
+
+def test_zero_shot_vectors_use_the_rewards_the_env_gave():
+    """w_r is the reward the env itself gave at each inference-buffer transition, regressed on
+    the features (FB: mean of r B(s')); z_r is its projection. The rewards are recorded from the
+    env while the buffer is made, not recomputed by the relabelling code under test."""
+    env = gym.make(ENV_ID)
+    rng = np.random.default_rng(3)
+    obs, _ = env.reset(seed=3)
+    rows: dict[str, list] = {name: [] for name in InferenceBuffer.field_names()}
+    rewards = []
+    for _ in range(400):
+        action = rng.uniform(-1, 1, 2).astype(np.float32)
+        next_obs, reward, *_ = env.step(action)
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+            rows[name].append(value)
+        rewards.append(reward)
+        obs = next_obs
+    assert np.count_nonzero(rewards) > 10  # the start room's target: some reward to regress
+    torch.manual_seed(0)
+    bfm = FBModel(4, 2, TINY, domain="pointmass_maze", preset="cpu")
+    bfm.set_inference_buffer(InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()}))
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST)
+    with torch.no_grad():
+        expected = bfm.reward_weights(np.asarray(rows["next_observation"], np.float32), np.asarray(rewards, np.float32))
+    np.testing.assert_allclose(model.w_r, expected.numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(model.z_r, bfm.project_z(expected).numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_one_update_is_algorithm_1(bfm):
+    """One update on a fixed batch, recomputed by hand from the frozen BFM and the critics:
+    the TD target r + gamma (1 - d) (psi(s', pi_z(s'), z_r)^T w_r + min_k Q'_res_k(s', pi_z(s'))),
+    the critic loss sum_k mse(psi(s, a, z_r)^T w_r + Q_res_k(s, a), y), and the z step: Adam's
+    first step along the gradient of E[psi(s', pi_z(s'), z_r)^T w_r + Q_res_1(s', pi_z(s'))]
+    (ascent, under the critic just updated), then back onto the sphere."""
+    lr = 1e-2
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=lr, warm_start_steps=64, target_policy_noise=0.0,
+                 action_noise=noise(), **FAST)
+    model.learn(64)  # the warm start: transitions, no update
+    assert model._n_updates == 0
+    data = model.replay_buffer.sample(32)
+    model.replay_buffer.sample = lambda *args, **kwargs: data
+    policy, z_old = model.policy, model.policy.actor.z.detach().clone()
+    z_r, w_r, gamma = policy.z_r, policy.w_r, model.gamma
+    with torch.no_grad():
+        next_actions = bfm.act(data.next_observations, z_old)
+        next_q = torch.minimum(*model.critic_target(data.next_observations, next_actions)) + bfm.q_value(
+            data.next_observations, next_actions, z_r, w_r).unsqueeze(-1)
+        target = data.rewards + gamma * (1 - data.dones) * next_q
+        base = bfm.q_value(data.observations, data.actions, z_r, w_r).unsqueeze(-1)
+        expected_loss = sum(torch.nn.functional.mse_loss(base + q, target) for q in model.critic(data.observations, data.actions))
+
+    model.train(gradient_steps=1, batch_size=32)
+    assert model._n_updates == 1
+    np.testing.assert_allclose(model.logger.name_to_value["train/critic_loss"], expected_loss.item(), rtol=1e-5)
+
+    z = z_old.clone().requires_grad_(True)
+    actions = bfm.act(data.next_observations, z)
+    objective = (model.critic.q1_forward(data.next_observations, actions).squeeze(-1) + bfm.q_value(data.next_observations, actions, z_r, w_r)).mean()
+    (gradient,) = torch.autograd.grad(objective, z)
+    adam_first_step = lr * gradient / (gradient.abs() + 1e-8)  # m_hat = g, v_hat = g^2 at step 1
+    expected_z = math.sqrt(bfm.z_dim) * torch.nn.functional.normalize(z_old + adam_first_step, dim=0)
+    torch.testing.assert_close(model.policy.actor.z.detach(), expected_z, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        after = bfm.act(data.next_observations, model.policy.actor.z)
+        improved = (model.critic.q1_forward(data.next_observations, after).squeeze(-1) + bfm.q_value(data.next_observations, after, z_r, w_r)).mean()
+    assert improved > objective  # the step went up the critic, not down
 
 
 def test_z_changes_only_through_the_actor_step(bfm):

@@ -1,4 +1,3 @@
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -77,16 +76,21 @@ def test_relabel_unknown_id_lists_the_valid_ones():
         relabel("sb3_latent/humanoid-run-v0", np.zeros((1, 4)), np.zeros((1, 2)))
 
 
-def test_pointmass_relabel_is_vectorised():
+def test_pointmass_relabel_is_vectorised(monkeypatch):
+    """Pointmass rewards come from one vectorised call: the per-state scoring path (set the
+    state, ask the task) is never taken, and the rewards match the env's own."""
     rng = np.random.default_rng(0)
     states = np.concatenate([rng.uniform(-0.29, 0.29, (100_000, 2)), rng.uniform(-0.2, 0.2, (100_000, 2))], axis=1)
     actions = rng.uniform(-1, 1, (100_000, 2))
     id = env_id("pointmass_maze", "reach_bottom_right")
-    relabel(id, states[:10], actions[:10])
-    start = time.perf_counter()
-    rewards = relabel(id, states, actions)
-    # ~20 ms here: a per-row loop would take seconds.
-    assert time.perf_counter() - start < 1.0
+    task_class = type(gym.make(id).unwrapped.task)
+
+    def per_state(*args, **kwargs):
+        raise AssertionError("relabel scored a pointmass state one at a time")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(task_class, "get_reward", per_state)
+        rewards = relabel(id, states, actions)
     env = gym.make(id).unwrapped
     for i in range(0, 100_000, 25_000):
         env.reset(options={"state": states[i]})
