@@ -320,3 +320,27 @@ def test_q_value_takes_one_reward_vector_for_the_batch():
     z = model.sample_z(1)[0]
     with pytest.raises(ValueError, match=r"reward_weights has shape \(4, 8\): expected one vector of shape \(8,\)"):
         model.q_value(obs, action, z, torch.zeros(4, 8))
+
+
+@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
+def test_wrong_shapes_are_named(kind):
+    """Every interface method names the argument whose shape is wrong, instead of failing deep
+    inside a matmul (or, for act_from_observation_part, silently computing with the wrong z)."""
+    from sb3_latent.bfm.train import MODELS
+
+    model_cls, _ = MODELS[kind]
+    model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class.preset("cpu", z_dim=8, hidden_dim=32))
+    obs, action, z, w = torch.zeros(3, OBS_DIM), torch.zeros(3, ACTION_DIM), model.sample_z(1)[0], torch.zeros(8)
+    cases = [
+        ("obs has shape \\(3, 5\\): expected \\[batch, 4\\]", lambda: model.act(torch.zeros(3, 5), z)),
+        ("obs has shape \\(4,\\)", lambda: model.features(torch.zeros(4))),
+        ("z has shape \\(9,\\): expected \\[8\\]", lambda: model.act(obs, torch.zeros(9))),
+        ("z has shape \\(2, 8\\): expected \\[8\\] .* or \\[3, 8\\]", lambda: model.successor_features(obs, action, torch.zeros(2, 8))),
+        ("action has shape \\(3, 3\\): expected \\[3, 2\\]", lambda: model.q_value(obs, torch.zeros(3, 3), z, w)),
+        ("reward has 7 entries for 3 observations", lambda: model.reward_weights(obs, torch.zeros(7))),
+        ("z has shape \\(9,\\)", lambda: model.act_from_observation_part(model.act_observation_part(obs), torch.zeros(9))),
+    ]
+    for message, call in cases:
+        with pytest.raises(ValueError, match=message):
+            call()
+    assert model.act(obs, z).shape == (3, ACTION_DIM) and model.act(obs, z.expand(3, -1)).shape == (3, ACTION_DIM)

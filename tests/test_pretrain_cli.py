@@ -61,5 +61,30 @@ def test_train_resume_and_export(dataset, tmp_path):
 def test_bad_arguments_are_named(dataset, tmp_path):
     with pytest.raises(SystemExit, match="not tasks of pointmass_maze"):
         train(dataset, tmp_path / "a", 10, "--eval-tasks", "walk")
-    with pytest.raises(ValueError, match="has no field 'nope'"):
+    with pytest.raises(SystemExit, match="has no field 'nope'"):
         train(dataset, tmp_path / "b", 10, "--set", "nope=1")
+    with pytest.raises(SystemExit, match="batch_size=1e3: batch_size takes a int"):
+        train(dataset, tmp_path / "c", 10, "--set", "batch_size=1e3")
+    with pytest.raises(SystemExit, match="--resume: .*does not exist"):
+        train(dataset, tmp_path / "typo", 10, "--resume")
+
+
+def test_resuming_never_loses_what_was_saved(dataset, tmp_path):
+    """A resume that dies before its first checkpoint, resumed again, keeps both earlier logs;
+    a resume that changes the config is refused; a save interrupted after moving the old
+    checkpoint aside is recovered; a checkpoint is never exported onto itself."""
+    out = tmp_path / "run"
+    train(dataset, out, 20)
+    first_log = (out / "logs" / "progress.csv").read_text()
+    train(dataset, out, 20, "--resume")  # nothing to do: it only moves the log aside and writes a new one
+    train(dataset, out, 20, "--resume")
+    assert (out / "logs" / "progress_until_20.csv").read_text() == first_log
+    assert (out / "logs" / "progress_until_20_2.csv").is_file()
+    with pytest.raises(SystemExit, match="hidden_dim"):
+        train(dataset, out, 40, "--resume", "--set", "hidden_dim=64")
+    (out / "checkpoint").rename(out / ".checkpoint.old")  # as a save killed between its two renames leaves it
+    train(dataset, out, 40, "--resume")
+    assert load_bfm(out / "checkpoint").config.hidden_dim == 32 and not (out / ".checkpoint.old").exists()
+    with pytest.raises(ValueError, match="onto itself"):
+        export_model(out / "checkpoint", out / "checkpoint")
+    assert (out / "checkpoint" / "trainer.safetensors").is_file()

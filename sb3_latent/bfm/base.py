@@ -137,9 +137,39 @@ class BaseBFM(nn.Module, abc.ABC):
     def _as_tensor(self, x: TensorLike) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32, device=self.device)
 
+    def _obs(self, obs: TensorLike, name: str = "obs") -> torch.Tensor:
+        """A batch of observations as a tensor, ``[batch, obs_dim]``, or a clear error."""
+        obs = self._as_tensor(obs)
+        if obs.dim() != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"{name} has shape {tuple(obs.shape)}: expected [batch, {self.obs_dim}] (this model's obs_dim)")
+        return obs
+
+    def _action(self, action: TensorLike, batch: int) -> torch.Tensor:
+        """The actions of a batch as a tensor, ``[batch, action_dim]``, or a clear error."""
+        action = self._as_tensor(action)
+        if action.shape != (batch, self.action_dim):
+            raise ValueError(f"action has shape {tuple(action.shape)}: expected [{batch}, {self.action_dim}] (one per observation)")
+        return action
+
+    def _z(self, z: TensorLike, batch: int | None = None) -> torch.Tensor:
+        """Latents as a tensor: one ``[d]`` for the whole batch, or ``[batch, d]``; else a clear error."""
+        z = self._as_tensor(z)
+        if z.shape[-1:] != (self.z_dim,) or z.dim() > 2 or (z.dim() == 2 and batch is not None and len(z) != batch):
+            rows = "batch" if batch is None else batch
+            raise ValueError(f"z has shape {tuple(z.shape)}: expected [{self.z_dim}] (one latent for the batch) or [{rows}, {self.z_dim}]")
+        return z
+
+    def _rewards(self, reward: TensorLike, batch: int) -> torch.Tensor:
+        """One reward per observation as a tensor ``[batch]``, or a clear error."""
+        reward = self._as_tensor(reward)
+        if reward.numel() != batch:
+            raise ValueError(f"reward has {reward.numel()} entries for {batch} observations: expected one per observation")
+        return reward.reshape(-1)
+
     def _obs_and_z(self, obs: TensorLike, z: TensorLike) -> tuple[torch.Tensor, torch.Tensor]:
         """Tensors of a batch of observations and their latents; one latent ``[d]`` is shared by the batch."""
-        obs, z = self._as_tensor(obs), self._as_tensor(z)
+        obs = self._obs(obs)
+        z = self._z(z, len(obs))
         if z.dim() == 1:
             z = z.expand(obs.shape[0], -1)
         return obs, z
@@ -173,11 +203,11 @@ class BaseBFM(nn.Module, abc.ABC):
     # update; storing them once per state removes about half of that work, same maths.
     def act_observation_part(self, obs: TensorLike) -> torch.Tensor:
         """The z-independent part of ``act(obs, z)``, ``[batch, k]``."""
-        return self.actor.observation_part(self._as_tensor(obs))
+        return self.actor.observation_part(self._obs(obs))
 
     def act_from_observation_part(self, observation_part: torch.Tensor, z: TensorLike) -> torch.Tensor:
         """``act(obs, z, deterministic=True)`` from ``act_observation_part(obs)``; ``z`` is ``[d]`` or ``[batch, d]``."""
-        return self.actor.forward_from_observation_part(observation_part, self._as_tensor(z))
+        return self.actor.forward_from_observation_part(observation_part, self._z(z, len(observation_part)))
 
     def successor_latent_part(self, obs: TensorLike, z: TensorLike) -> torch.Tensor:
         """The action-independent part of ``successor_features(obs, a, z)``, ``[heads, batch, k]``."""
@@ -204,7 +234,7 @@ class BaseBFM(nn.Module, abc.ABC):
         product is taken inside the network's output layer
         (:meth:`~sb3_latent.bfm.nn.ForwardNetwork.value`): same number, fewer FLOPs."""
         obs, z = self._obs_and_z(obs, z)
-        return self.successor_network.value(obs, self._as_tensor(action), z, self._reward_weights(reward_weights)).mean(0).squeeze(-1)
+        return self.successor_network.value(obs, self._action(action, len(obs)), z, self._reward_weights(reward_weights)).mean(0).squeeze(-1)
 
     def _reward_weights(self, reward_weights: TensorLike) -> torch.Tensor:
         w = self._as_tensor(reward_weights)
@@ -216,8 +246,8 @@ class BaseBFM(nn.Module, abc.ABC):
         self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike, reward_weights: TensorLike
     ) -> torch.Tensor:
         """``q_value(obs, action, z, reward_weights)`` from ``successor_latent_part(obs, z)``, shape ``[batch]``."""
-        network, obs = self.successor_network, self._as_tensor(obs)
-        return network.value_from_latent_part(latent_part, obs, self._as_tensor(action), self._reward_weights(reward_weights)).mean(0).squeeze(-1)
+        network, obs = self.successor_network, self._obs(obs)
+        return network.value_from_latent_part(latent_part, obs, self._action(action, len(obs)), self._reward_weights(reward_weights)).mean(0).squeeze(-1)
 
     def set_inference_buffer(self, buffer: InferenceBuffer) -> None:
         """Attach the states used for reward inference (kept in the checkpoint)."""
@@ -295,13 +325,23 @@ def _is_checkpoint_file(path: Path) -> bool:
     return path.name == CONFIG_FILE or path.suffix == ".safetensors"
 
 
+def recover_interrupted_save(path: str | os.PathLike) -> None:
+    """Put back the previous checkpoint if a save was interrupted between moving it aside (as
+    ``.<name>.old``) and moving the new one in: then ``.<name>.old`` is the only copy left."""
+    path = Path(path)
+    old = path.with_name(f".{path.name}.old")
+    if old.is_dir() and not path.exists():
+        old.rename(path)
+
+
 def _replace_dir(new: Path, path: Path) -> None:
     """Move ``new`` to ``path``, keeping the old folder until the new one is in place (and
     putting it back if that fails). What the old folder holds besides checkpoint files (a
     README, notes) is copied into the new one: saving a model over a folder never deletes a
     user's files."""
+    recover_interrupted_save(path)
     old = path.with_name(f".{path.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)  # a stale copy: the checkpoint it backed up is in place
     if path.exists():
         for entry in path.iterdir():
             if _is_checkpoint_file(entry) or (new / entry.name).exists():

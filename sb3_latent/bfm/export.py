@@ -11,7 +11,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", help="a checkpoint folder, e.g. runs/fb/checkpoint")
     parser.add_argument("out", help="where to write the frozen model, e.g. sb3_latent/pretrained/pointmass_maze_fb")
     args = parser.parse_args(argv)
-    print(f"exported to {export_model(args.checkpoint, args.out)}")
+    try:
+        print(f"exported to {export_model(args.checkpoint, args.out)}")
+    except ValueError as error:  # CheckpointError included: a clear message, no traceback
+        raise SystemExit(str(error)) from error
 
 
 if __name__ == "__main__":

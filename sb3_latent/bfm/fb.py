@@ -126,14 +126,14 @@ class FBModel(BaseBFM):
 
     def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
         obs, z = self._obs_and_z(obs, z)
-        return self.forward_net(obs, self._as_tensor(action), z).mean(0)
+        return self.forward_net(obs, self._action(action, len(obs)), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
-        return self.backward_net(self._as_tensor(obs)) @ self.backward_cov_inv
+        return self.backward_net(self._obs(obs)) @ self.backward_cov_inv
 
     def reward_weights(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
-        backward = self.backward_net(self._as_tensor(next_obs))
-        return (self._as_tensor(reward).reshape(-1, 1) * backward).mean(0)
+        backward = self.backward_net(self._obs(next_obs, "next_obs"))
+        return (self._rewards(reward, len(backward)).reshape(-1, 1) * backward).mean(0)
 
     @torch.no_grad()
     def update_whitening(self, next_obs: TensorLike) -> None:

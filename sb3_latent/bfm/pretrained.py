@@ -49,5 +49,7 @@ def default_pretrained_name(domain: str) -> str:
 def export_model(checkpoint: str | Path, out: str | Path) -> Path:
     """Copy a training checkpoint as a frozen model: the validated model and its inference
     buffer, without the trainer's state (targets, optimisers) that only resuming needs."""
+    if Path(out).resolve() == Path(checkpoint).resolve():
+        raise ValueError(f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder")
     load_bfm(checkpoint).save(out)
     return Path(out)

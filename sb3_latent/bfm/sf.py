@@ -109,15 +109,15 @@ class SFModel(BaseBFM):
 
     def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
         obs, z = self._obs_and_z(obs, z)
-        return self.sf_net(obs, self._as_tensor(action), z).mean(0)
+        return self.sf_net(obs, self._action(action, len(obs)), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
-        return self.feature_net(self._as_tensor(obs))
+        return self.feature_net(self._obs(obs))
 
     def reward_weights(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         # Solved in float64: the covariance of learned features is often badly conditioned.
         phi = self.features(next_obs).double()
-        reward = self._as_tensor(reward).double().reshape(-1)
+        reward = self._rewards(reward, len(phi)).double()
         cov = phi.T @ phi / len(phi)
         ridge = self.config.reward_ridge * cov.diagonal().mean().clamp_min(1e-12)
         cov = cov + ridge * torch.eye(self.z_dim, dtype=cov.dtype, device=cov.device)

@@ -30,7 +30,7 @@ import torch
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
 
-from sb3_latent.bfm.base import BaseBFM, InferenceBuffer, load_bfm
+from sb3_latent.bfm.base import BaseBFM, InferenceBuffer, load_bfm, recover_interrupted_save
 from sb3_latent.bfm.buffer import OfflineReplay
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
@@ -57,7 +57,15 @@ def parse_overrides(config_cls: type, pairs: list[str]) -> dict[str, Any]:
         if key not in fields:
             raise ValueError(f"--set {key}: {config_cls.__name__} has no field {key!r}; fields: {sorted(fields)}")
         default = fields[key].default
-        overrides[key] = type(default)(value) if not isinstance(default, bool) else value.lower() in ("1", "true", "yes")
+        if isinstance(default, bool):
+            if value.lower() not in ("1", "true", "yes", "0", "false", "no"):
+                raise ValueError(f"--set {key}={value}: expected true or false")
+            overrides[key] = value.lower() in ("1", "true", "yes")
+            continue
+        try:
+            overrides[key] = type(default)(value)
+        except ValueError as error:
+            raise ValueError(f"--set {key}={value}: {key} takes a {type(default).__name__} ({error})") from error
     return overrides
 
 
@@ -101,6 +109,15 @@ def load_dataset(folders: list[str], max_episodes: int | None):
     }
 
 
+def _unused_name(path: Path) -> Path:
+    """``path``, or ``<stem>_2<suffix>``, ``_3``, ... if taken: a log moved aside never replaces another."""
+    candidate, n = path, 1
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}_{n}{path.suffix}")
+    return candidate
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> Path:
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
@@ -111,8 +128,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     checkpoint_dir = out / "checkpoint"
+    recover_interrupted_save(checkpoint_dir)
     if checkpoint_dir.exists() and not args.resume:
         raise SystemExit(f"{checkpoint_dir} exists: pass --resume to continue that run, or choose another --out")
+    if args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
+        what = "has no trainer state (an exported model cannot be resumed)" if checkpoint_dir.exists() else "does not exist"
+        raise SystemExit(f"--resume: {checkpoint_dir} {what}; check --out, or start a new run without --resume")
+
     if args.domain not in TASKS:
         raise SystemExit(f"--domain {args.domain!r}: expected one of {sorted(TASKS)}")
     tasks = list(TASKS[args.domain]) if args.eval_tasks == "all" else [] if args.eval_tasks == "none" else args.eval_tasks.split(",")
@@ -120,15 +142,25 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     if unknown:
         raise SystemExit(f"--eval-tasks: {unknown} are not tasks of {args.domain}; expected some of {TASKS[args.domain]}")
 
+    model_cls, trainer_cls = MODELS[args.model]
+    try:
+        overrides = parse_overrides(model_cls.config_class, args.overrides)
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
     data = load_dataset(args.dataset, args.max_episodes)
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
     buffer = InferenceBuffer(
         observation=data["observation"], action=data["action"], next_observation=data["next_observation"], next_physics=data["next_physics"]
     ).subsample(args.inference_buffer_size, seed=args.seed)
 
-    model_cls, trainer_cls = MODELS[args.model]
-    if args.resume and checkpoint_dir.exists():
+    if args.resume:
         exported = load_bfm(checkpoint_dir, expected_kind=model_cls.kind)
+        # "The same command with --resume" is the way to resume: its --set must agree with the
+        # checkpoint's config, which the resumed run keeps.
+        changed = {k: v for k, v in overrides.items() if getattr(exported.config, k) != v}
+        if changed:
+            was = {k: getattr(exported.config, k) for k in changed}
+            raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
         model = model_cls(exported.obs_dim, exported.action_dim, exported.config, domain=args.domain, preset=exported.preset).to(args.device)
         trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
         from safetensors.torch import load_file
@@ -137,7 +169,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
             raise SystemExit(f"{checkpoint_dir}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
     else:
-        config = model_cls.config_class.preset(args.preset, args.domain, **parse_overrides(model_cls.config_class, args.overrides))
+        config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
         trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
     model.set_inference_buffer(buffer)
@@ -146,10 +178,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     if trainer.num_updates:
         # A resumed run keeps what the interrupted one wrote: its commands, and its CSV log
         # (SB3's CSV writer truncates the file it opens), moved aside under its last update.
-        command = (out / "command.txt").read_text() + f"# resumed at {trainer.num_updates} updates:\n" + command
+        earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else "# (no command.txt was found)\n"
+        command = earlier + f"# resumed at {trainer.num_updates} updates:\n" + command
         previous_log = out / "logs" / "progress.csv"
         if previous_log.exists():
-            previous_log.rename(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv"))
+            previous_log.rename(_unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
     (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
