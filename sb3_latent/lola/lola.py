@@ -23,6 +23,7 @@ from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
 from sb3_latent.latent_env import BFMLatentEnv
 from sb3_latent.lola.policies import LatentGaussianPolicy
+from sb3_latent.serialization import PickleFreeSaveMixin
 
 SelfLoLA = TypeVar("SelfLoLA", bound="LoLA")
 
@@ -145,7 +146,7 @@ class _Task:
     visited: VisitedStates
 
 
-class LoLA(BaseAlgorithm):
+class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     """Lookahead Latent Adaptation (Sikchi et al., 2025, Section 3.2).
 
     A Gaussian N(mu, sigma) over the latents of a frozen BFM, mu initialised at the zero-shot

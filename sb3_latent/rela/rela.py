@@ -45,6 +45,7 @@ from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv
 from sb3_latent.rela.buffers import BaseValueReplayBuffer
 from sb3_latent.rela.policies import ResidualLatentPolicy, bfm_actor_kwargs
+from sb3_latent.serialization import PickleFreeSaveMixin
 
 SelfBFMAlgorithm = TypeVar("SelfBFMAlgorithm", bound="BFMAdaptationMixin")
 BFMArg = BaseBFM | str | os.PathLike | None
@@ -89,7 +90,7 @@ def _task_id(env: GymEnv | str) -> str:
     return spec.id
 
 
-class BFMAdaptationMixin:
+class BFMAdaptationMixin(PickleFreeSaveMixin):
     """What ReLA and the TD3 baselines share on top of SB3's off-policy machinery:
 
     - resolving the frozen BFM (object, checkpoint path, latent env, or the shipped default),

@@ -1,0 +1,104 @@
+"""Pickle-free zips: LoLA, ReLA and the TD3 baselines save no pickle and load none."""
+
+from __future__ import annotations
+
+import base64
+import json
+import zipfile
+
+import cloudpickle
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.utils import LinearSchedule
+from test_lola import TINY
+from test_rela import FAST, ENV_ID, make_bfm
+from test_latent_env import LATENT, small_fb
+
+from sb3_latent import LoLA, ReLA
+from sb3_latent.serialization import PICKLED, decode, encode
+
+
+def zip_data(path) -> dict:
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("data"))
+
+
+def has_pickle(value) -> bool:
+    if isinstance(value, dict):
+        return PICKLED in value or any(has_pickle(v) for v in value.values())
+    return isinstance(value, list) and any(has_pickle(v) for v in value)
+
+
+@pytest.fixture(scope="module")
+def latent_env(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bfm") / "checkpoint"
+    small_fb().save(path)
+    return gym.make(LATENT, bfm=path)
+
+
+def test_lola_and_rela_zips_hold_no_pickle_and_round_trip(latent_env, tmp_path):
+    lola = LoLA("BFMPolicy", latent_env, seed=0, learning_rate=LinearSchedule(0.1, 0.01, 0.5),
+                policy_kwargs={"optimizer_class": torch.optim.SGD}, **TINY)
+    lola.learn(40)
+    lola.save(tmp_path / "lola.zip")
+    rela = ReLA("BFMPolicy", ENV_ID, bfm=make_bfm(), action_noise=NormalActionNoise(np.zeros(2), 0.3 * np.ones(2)), **FAST)
+    rela.learn(40)
+    rela.save(tmp_path / "rela.zip")
+    for name in ("lola", "rela"):
+        assert not has_pickle(zip_data(tmp_path / f"{name}.zip")), name
+
+    loaded = LoLA.load(tmp_path / "lola.zip", env=latent_env)
+    assert loaded.policy.optimizer_class is torch.optim.SGD and loaded.observation_space == lola.observation_space
+    assert loaded.lr_schedule(0.25) == pytest.approx(lola.lr_schedule(0.25))
+    obs = latent_env.observation_space.sample()
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], lola.predict(obs, deterministic=True)[0])
+    loaded_rela = ReLA.load(tmp_path / "rela.zip", bfm=rela.bfm)
+    np.testing.assert_array_equal(loaded_rela.action_noise._sigma, rela.action_noise._sigma)
+    assert loaded_rela.train_freq == rela.train_freq and loaded_rela.replay_buffer_class is rela.replay_buffer_class
+
+
+def test_a_pickled_entry_is_refused_not_run(latent_env, tmp_path):
+    """A zip whose data holds a cloudpickle (SB3's own save writes them) is refused, and its
+    payload is never executed; custom_objects can stand in for the entry."""
+    model = LoLA("BFMPolicy", latent_env, seed=0, **TINY)
+    BaseAlgorithm.save(model, tmp_path / "sb3.zip")  # SB3's save: pickles the spaces, the policy class...
+    with pytest.raises(ValueError, match="pickled"):
+        LoLA.load(tmp_path / "sb3.zip", env=latent_env)
+
+    model.save(tmp_path / "ours.zip")
+    marker = tmp_path / "ran"
+    payload = base64.b64encode(cloudpickle.dumps(_Payload(str(marker)))).decode()
+    with zipfile.ZipFile(tmp_path / "ours.zip") as archive:
+        parts = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(parts["data"])
+    data["n_trajectories"] = {":type:": "<class 'int'>", PICKLED: payload}
+    parts["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "tampered.zip", "w") as archive:
+        for name, content in parts.items():
+            archive.writestr(name, content)
+    with pytest.raises(ValueError, match="n_trajectories"):
+        LoLA.load(tmp_path / "tampered.zip", env=latent_env)
+    assert not marker.exists()
+    assert LoLA.load(tmp_path / "tampered.zip", env=latent_env, custom_objects={"n_trajectories": 4}).n_trajectories == 4
+    assert not marker.exists()
+
+
+class _Payload:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_what_cannot_be_saved_without_pickle_is_named():
+    with pytest.raises(ValueError, match="learning_rate is a Python function"):
+        encode(lambda progress: 0.1 * progress, "learning_rate")
+    with pytest.raises(ValueError, match="only classes of"):
+        decode({"__sb3_latent__": "class", "path": "os:system"})
+    space = gym.spaces.Box(np.array([-1.0, -np.inf], np.float32), np.array([2.0, np.inf], np.float32))
+    assert decode(json.loads(json.dumps(encode(space, "space")))) == space
