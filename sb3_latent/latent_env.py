@@ -74,8 +74,10 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         action_noise: float = 0.0,
         seed: int | None = None,
     ) -> None:
-        if action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+        if not isinstance(action_noise, (int, float)) or action_noise < 0:
+            raise ValueError(f"action_noise must be a number >= 0, got {action_noise!r}")
+        if not isinstance(task_env, (gym.Env, str)):
+            raise TypeError(f"task_env must be a task env or its id, got {type(task_env).__name__}")
         self.task_env = gym.make(task_env) if isinstance(task_env, str) else task_env
         self.task_id = _task_env_id(self.task_env)
         domain, _ = parse_env_id(self.task_id)
@@ -84,8 +86,10 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         #: The checkpoint folder the BFM was loaded from (``None`` for a BFM passed as an object).
         self.bfm_path: str | None = None
         if isinstance(bfm, (str, os.PathLike)):
-            self.bfm_path = str(bfm_folder(bfm))
+            self.bfm_path = str(bfm_folder(bfm).resolve())
             bfm = load_bfm(self.bfm_path)
+        if not isinstance(bfm, BaseBFM):
+            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
         self.bfm = bfm
         source = self.bfm_path or type(bfm).__name__
         if bfm.domain is not None and bfm.domain != domain:

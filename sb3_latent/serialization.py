@@ -163,6 +163,8 @@ class PickleFreeSaveMixin:
     def load(cls, path: Any, env: Any = None, device: Any = "auto", custom_objects: dict[str, Any] | None = None, **kwargs: Any) -> Any:
         """SB3's ``load`` with the encoded attributes rebuilt; a zip holding a pickled entry that
         ``custom_objects`` does not replace is refused."""
+        if isinstance(env, str):  # an env id, as the constructors accept
+            env = gym.make(env)
         custom_objects = dict(custom_objects or {})
         data = _read_data(path)
         pickled = sorted(k for k, v in data.items() if isinstance(v, dict) and PICKLED in v and k not in custom_objects)

@@ -152,6 +152,8 @@ def test_another_bfm_is_refused(env, tmp_path):
     other_env = gym.make(LATENT, bfm=other_path)
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
         LoLA.load(tmp_path / "lola", env=other_env)
+    with pytest.raises(ValueError, match="Action spaces do not match"):
+        LoLA.load(tmp_path / "lola", env=LATENT)  # an id works as env (here: the shipped model, d = 50, not 8)
     before = model.env
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
         model.set_env(other_env)
@@ -254,6 +256,12 @@ def test_clear_errors(env, monkeypatch):
         LoLA("BFMPolicy", env, lookahead_horizon=0)
     with pytest.raises(ValueError, match="z_init"):
         LoLA("BFMPolicy", env, z_init="zeros")
+    with pytest.raises(ValueError, match="buffer_size must be at least 1"):
+        LoLA("BFMPolicy", env, buffer_size=0)
+    with pytest.raises(TypeError, match="lookahead_horizon must be an int, got 3.5"):
+        LoLA("BFMPolicy", env, lookahead_horizon=3.5)
+    with pytest.raises(ValueError, match="needs a latent env"):
+        LoLA("BFMPolicy", None)
     monkeypatch.delattr(DMCVectorEnv, "get_state")
     with pytest.raises(ValueError, match="cannot get_state"):
         LoLA("BFMPolicy", env)

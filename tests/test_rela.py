@@ -11,7 +11,7 @@ import torch
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, task_reward_weights
-from sb3_latent.bfm import bfm_fingerprint
+from sb3_latent.bfm import CheckpointError, bfm_fingerprint
 from sb3_latent.rela import ReLA
 
 ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
@@ -303,6 +303,19 @@ def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path):
     assert loaded.bfm_fingerprint == bfm_fingerprint(loaded.bfm)
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
         ReLA.load(tmp_path / "rela.zip", bfm=make_bfm(seed=1))
+
+
+def test_load_from_another_working_directory(tmp_path, monkeypatch):
+    """A BFM given by a relative path is recorded by its absolute one: load() works from elsewhere."""
+    make_bfm().save(tmp_path / "runs" / "fb")
+    monkeypatch.chdir(tmp_path)
+    model = ReLA("BFMPolicy", ENV_ID, bfm="runs/fb", **FAST)
+    model.save(tmp_path / "rela.zip")
+    monkeypatch.chdir(tmp_path / "runs")
+    assert ReLA.load(tmp_path / "rela.zip").bfm_source == str(tmp_path / "runs" / "fb")
+    (tmp_path / "runs" / "fb").rename(tmp_path / "runs" / "moved")
+    with pytest.raises(CheckpointError, match="pass it as load"):
+        ReLA.load(tmp_path / "rela.zip")
 
 
 def test_in_memory_bfm_must_be_given_on_load(bfm, tmp_path):

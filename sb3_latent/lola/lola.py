@@ -214,6 +214,8 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
+        if env is None and _init_setup_model:
+            raise ValueError("LoLA needs a latent env (a BFMLatentEnv or an id such as 'sb3_latent/pointmass_maze-reach_top_left-latent-v0')")
         super().__init__(
             policy,
             env,
@@ -226,6 +228,12 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             seed=seed,
             supported_action_spaces=(spaces.Box,),
         )
+        for name, value in (("n_trajectories", n_trajectories), ("n_latents_per_state", n_latents_per_state),
+                            ("lookahead_horizon", lookahead_horizon), ("buffer_size", buffer_size)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+                raise TypeError(f"{name} must be an int, got {value!r}")
+        if buffer_size < 1:
+            raise ValueError(f"buffer_size must be at least 1 (visited states kept for nu), got {buffer_size}")
         if n_latents_per_state < 2:
             raise ValueError(f"n_latents_per_state must be at least 2 (leave-one-out baseline), got {n_latents_per_state}")
         if n_trajectories < n_latents_per_state or n_trajectories % n_latents_per_state:

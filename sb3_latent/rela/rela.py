@@ -37,9 +37,9 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
-from sb3_latent.bfm.base import BaseBFM, bfm_fingerprint, load_bfm
+from sb3_latent.bfm.base import BaseBFM, CheckpointError, bfm_fingerprint, load_bfm
 from sb3_latent.bfm.nn import project_to_cap
-from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
+from sb3_latent.bfm.pretrained import PRETRAINED_DIR, bfm_folder, default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv
@@ -144,11 +144,17 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         against the saved fingerprint."""
         bfm = self.bfm
         if isinstance(bfm, (str, os.PathLike)):
-            self.bfm_source = str(bfm)
-            bfm = load_bfm(bfm_folder(bfm))
+            folder = bfm_folder(bfm)
+            # A shipped model is recorded by name, a folder by its absolute path: load() then
+            # works from any working directory.
+            self.bfm_source = str(bfm) if folder.parent == PRETRAINED_DIR and str(bfm) == folder.name else str(folder.resolve())
+            bfm = load_bfm(folder)
         elif bfm is None:
             if self.bfm_source is not None:
-                bfm = load_bfm(bfm_folder(self.bfm_source))
+                try:
+                    bfm = load_bfm(bfm_folder(self.bfm_source))
+                except CheckpointError as error:
+                    raise CheckpointError(f"{error}. This model was adapted on that BFM: pass it as load(..., bfm=<model or folder>)") from error
             elif domain is not None:
                 self.bfm_source = default_pretrained_name(domain)
                 bfm = load_pretrained(self.bfm_source)
