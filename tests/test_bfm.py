@@ -152,6 +152,22 @@ def test_missing_field_is_named(checkpoint, field):
         load_bfm(checkpoint)
 
 
+@pytest.mark.parametrize(
+    "field, value, message",
+    [("obs_dim", "4", "field 'obs_dim' is '4', expected a positive int"), ("kind", ["fb"], "field 'kind' is \\['fb'\\], expected a str"),
+     ("z_dim", 0, "field 'z_dim' is 0, expected a positive int"), ("config.hidden_dim", "256", "field 'config.hidden_dim' is '256', expected a int")],
+)
+def test_wrongly_typed_field_is_named(checkpoint, field, value, message):
+    config = json.loads((checkpoint / "config.json").read_text())
+    if field.startswith("config."):
+        config["config"][field.split(".")[1]] = value
+    else:
+        config[field] = value
+    (checkpoint / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match=message):
+        load_bfm(checkpoint)
+
+
 def test_dim_mismatch_between_config_and_weights_is_named(checkpoint):
     edit_config(checkpoint, obs_dim=OBS_DIM + 1)
     with pytest.raises(CheckpointError, match=r"model.safetensors: tensor .* has shape"):

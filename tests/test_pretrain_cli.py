@@ -67,6 +67,8 @@ def test_bad_arguments_are_named(dataset, tmp_path):
         train(dataset, tmp_path / "c", 10, "--set", "batch_size=1e3")
     with pytest.raises(SystemExit, match="--resume: .*does not exist"):
         train(dataset, tmp_path / "typo", 10, "--resume")
+    with pytest.raises(SystemExit, match="observations have 4 dims, expected 24 for domain walker"):
+        main(["--model", "fb", "--domain", "walker", "--dataset", str(dataset), "--steps", "10", "--out", str(tmp_path / "d")])
 
 
 def test_resuming_never_loses_what_was_saved(dataset, tmp_path):

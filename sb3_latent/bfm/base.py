@@ -382,6 +382,10 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
             f"{config_path}: field 'format_version' is {config['format_version']!r}, but sb3-latent "
             f"{__version__} reads format {CHECKPOINT_FORMAT_VERSION} (written by package_version {config['package_version']!r})"
         )
+    for field, kind in (("kind", str), ("obs_dim", int), ("action_dim", int), ("z_dim", int), ("config", dict)):
+        value = config[field]
+        if not isinstance(value, kind) or isinstance(value, bool) or (kind is int and value < 1):
+            raise CheckpointError(f"{config_path}: field {field!r} is {value!r}, expected a{' positive' if kind is int else ''} {kind.__name__}")
     if config["kind"] not in _MODEL_KINDS:
         raise CheckpointError(f"{config_path}: field 'kind' is {config['kind']!r}, expected one of {sorted(_MODEL_KINDS)}")
     return config
@@ -398,6 +402,11 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
         model_config = cls.config_class(**config["config"])
     except TypeError as error:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'config' does not fit {cls.config_class.__name__} ({error})") from error
+    for field in dataclasses.fields(model_config):
+        value, default = getattr(model_config, field.name), field.default
+        expected = float if isinstance(default, float) else type(default)
+        if isinstance(default, (bool, int, float, str)) and not (isinstance(value, expected) or (expected is float and type(value) is int)):
+            raise CheckpointError(f"{path / CONFIG_FILE}: field 'config.{field.name}' is {value!r}, expected a {expected.__name__}")
     if model_config.z_dim != config["z_dim"]:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'z_dim' is {config['z_dim']} but config.z_dim is {model_config.z_dim}")
     model = cls(config["obs_dim"], config["action_dim"], model_config, domain=config.get("domain"), preset=config.get("preset"))

@@ -100,10 +100,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def load_dataset(folders: list[str], max_episodes: int | None):
+def load_dataset(folders: list[str], max_episodes: int | None, domain: str | None = None):
+    """The transitions of every folder, concatenated; folders whose widths disagree with each
+    other, or with ``domain``'s env, are named."""
+    import gymnasium as gym
+
     from sb3_latent.data.exorl import load_transitions
+    from sb3_latent.envs import TASKS, env_id
 
     parts = [load_transitions(folder, max_episodes=max_episodes) for folder in folders]
+    if domain is not None:
+        env = gym.make(env_id(domain, TASKS[domain][0]))
+        expected = {"observation": env.observation_space.shape[0], "action": env.action_space.shape[0]}
+        env.close()
+    else:
+        expected = {"observation": parts[0].observation.shape[1], "action": parts[0].action.shape[1]}
+    for folder, part in zip(folders, parts):
+        for name, width in expected.items():
+            if getattr(part, name).shape[1] != width:
+                raise SystemExit(f"--dataset {folder}: {name}s have {getattr(part, name).shape[1]} dims, expected {width}"
+                                 + (f" for domain {domain}" if domain else f" as in {folders[0]}"))
     return {
         field.name: np.concatenate([getattr(p, field.name) for p in parts]) for field in dataclasses.fields(parts[0])
     }
@@ -147,7 +163,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         overrides = parse_overrides(model_cls.config_class, args.overrides)
     except ValueError as error:
         raise SystemExit(str(error)) from error
-    data = load_dataset(args.dataset, args.max_episodes)
+    data = load_dataset(args.dataset, args.max_episodes, args.domain)
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
     buffer = InferenceBuffer(
         observation=data["observation"], action=data["action"], next_observation=data["next_observation"], next_physics=data["next_physics"]
