@@ -13,7 +13,7 @@ import torch
 
 from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, FBTrainer, InferenceBuffer, OfflineReplay, load_bfm
 from sb3_latent.bfm import base as bfm_base
-from sb3_latent.bfm.nn import project_to_cap
+from sb3_latent.bfm.nn import project_to_cap, project_to_sphere
 from sb3_latent.bfm.trainer import TRAINER_FILE
 
 OBS_DIM, ACTION_DIM = 4, 2
@@ -360,3 +360,36 @@ def test_wrong_shapes_are_named(kind):
         with pytest.raises(ValueError, match=message):
             call()
     assert model.act(obs, z).shape == (3, ACTION_DIM) and model.act(obs, z.expand(3, -1)).shape == (3, ACTION_DIM)
+
+
+@pytest.mark.parametrize("target_pessimism", [0.0, 1.0])
+def test_fb_loss_assembly_matches_the_literal_formula(replay, target_pessimism):
+    """The trainer's FB loss, rebuilt by hand from its networks on one batch: the z prior (sphere
+    latents, goal rows replaced by B(g)), the target policy's smoothed action, the target
+    networks' measure F'^T B' combined by target_pessimism, the data discount, and the n x n
+    TD loss plus ortho_coef times the orthonormality loss, all written out literally."""
+    config = dataclasses.replace(TINY, target_pessimism=target_pessimism, ortho_coef=3.0)
+    trainer = FBTrainer(FBModel(OBS_DIM, ACTION_DIM, config), seed=0)
+    for _ in range(5):  # targets and online networks apart
+        trainer.update(replay.sample(config.batch_size, trainer.generator))
+    batch = replay.sample(16, trainer.generator)
+    discount = torch.linspace(0.0, 1.0, 16)  # some terminal transitions
+    batch = batch._replace(discount=discount)
+    noise = trainer._draw_noise(16)
+    model, n = trainer.model, 16
+    with torch.no_grad():
+        backward = model.backward_net(batch.next_obs)
+        z = torch.where(noise["use_goal"], project_to_sphere(backward[noise["goal_rows"]]), project_to_sphere(noise["z_prior"]))
+        smoothing = (noise["target_noise"] * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
+        next_action = (model.actor(batch.next_obs, z) + smoothing).clamp(-1, 1)
+        heads = trainer.target_forward(batch.next_obs, next_action, z) @ trainer.target_backward(batch.next_obs).T
+        target = heads.mean(0) - target_pessimism * (heads[0] - heads[1]).abs() / 2
+        target = config.discount * discount.reshape(-1, 1) * target
+        measure = model.forward_net(batch.obs, batch.action, z) @ backward.T  # [2, n, n]
+        off = ~torch.eye(n, dtype=torch.bool)
+        td = sum(0.5 * (m - target)[off].pow(2).mean() - (m.diagonal() - target.diagonal()).mean() for m in measure)
+        gram = backward @ backward.T
+        ortho = -gram.diagonal().mean() + 0.5 * gram[off].pow(2).mean()
+        expected = td + config.ortho_coef * ortho
+        loss, *_ = trainer._fb_losses(batch, **noise)
+    torch.testing.assert_close(loss, expected, rtol=1e-4, atol=1e-4)
