@@ -160,3 +160,24 @@ def test_td3_on_the_latent_env(bfm_path):
     assert model.num_timesteps == 300
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_evaluate_latents_matches_single_env_rollouts(bfm_path):
+    """evaluate_latents (one batch of envs, one latent per episode) gives the returns of plain
+    single-env episodes of pi_z from the same seeds: copy i runs z[i] from reset(seed=seed + i)."""
+    from sb3_latent.bfm import evaluate_latents, load_bfm
+
+    bfm = load_bfm(bfm_path)
+    z = bfm.sample_z(2, generator=torch.Generator().manual_seed(0))
+    batched = evaluate_latents(bfm, TASK, z, n_episodes=2, seed=5)
+    assert abs(batched[0] - batched[1]) > 1.0  # the two latents act differently: a swap would show
+    env = gym.make(TASK)
+    for i in range(2):
+        obs, _ = env.reset(seed=5 + i)
+        total, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                action = bfm.act(obs[None], z[i])[0].numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total, done = total + reward, terminated or truncated
+        assert batched[i] == pytest.approx(total, rel=1e-6, abs=1e-6), i
