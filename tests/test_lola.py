@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.logger import configure
 from test_latent_env import LATENT, SHIPPED, small_fb
 
@@ -299,3 +299,23 @@ def test_lola_beats_zero_shot_on_the_shipped_model():
         for seed in range(3)
     ]
     assert np.mean(adapted) > 1.1 * zero_shot, f"adapted {adapted} vs zero-shot {zero_shot:.1f}"
+
+
+def test_gamma_schedule_and_stopping_callback(env):
+    """gamma=None is the BFM's discount; a learning-rate schedule sets each update's step; a
+    callback that returns False stops learn() at once, with the steps taken so far counted."""
+    model = LoLA("BFMPolicy", env, seed=0, **TINY)
+    assert model._task.gamma == env.unwrapped.bfm.config.discount
+    assert LoLA("BFMPolicy", env, gamma=0.9, seed=0, **TINY)._task.gamma == 0.9
+
+    schedule = LoLA("BFMPolicy", env, seed=0, learning_rate=lambda progress: 0.1 * progress, **TINY)
+    schedule.learn(80)  # two updates: progress 1.0 then 0.5
+    assert schedule.policy.optimizer.param_groups[0]["lr"] == pytest.approx(0.05)
+
+    class StopAfter(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.n_calls < 25
+
+    stopped = LoLA("BFMPolicy", env, seed=0, **TINY)
+    stopped.learn(400, callback=StopAfter())
+    assert stopped.num_timesteps <= 40 and stopped._n_updates == 0

@@ -494,3 +494,22 @@ def test_a_replay_buffer_pickled_before_the_next_state_cache_still_loads(bfm, tm
         pickle.dump(old, f)
     model.load_replay_buffer(tmp_path / "buffer.pkl")
     assert set(model.replay_buffer.sample(4).next_state_parts) == {"actor", "successor"}
+
+
+def test_update_to_data_ratio(bfm):
+    """gradient_steps updates every train_freq env steps: UTD = gradient_steps / train_freq."""
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, train_freq=2, gradient_steps=3, policy_delay=3, **FAST)
+    model.learn(60)
+    assert model._n_updates == 90
+    assert model.logger.name_to_value["train/n_updates"] == 90
+
+
+def test_a_vec_env_of_latent_envs_is_refused(bfm, tmp_path):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_latent import BFMLatentEnv
+
+    bfm.save(tmp_path / "bfm")
+    latent = DummyVecEnv([lambda: BFMLatentEnv(ENV_ID, tmp_path / "bfm")])
+    with pytest.raises(ValueError, match="VecEnv of latent envs"):
+        ReLA("BFMPolicy", latent)
