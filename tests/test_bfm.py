@@ -244,6 +244,17 @@ def test_a_failed_swap_puts_the_old_folder_back(checkpoint, monkeypatch):
     assert (checkpoint / "README.md").read_text() == "notes"
 
 
+def test_saving_onto_a_file_or_the_current_folder(tmp_path, monkeypatch):
+    (tmp_path / "a_file").write_text("keep me")
+    with pytest.raises(CheckpointError, match="a file is there"):
+        make_model().save(tmp_path / "a_file")
+    assert (tmp_path / "a_file").read_text() == "keep me"
+    (tmp_path / "here").mkdir()
+    monkeypatch.chdir(tmp_path / "here")
+    make_model().save(".")
+    assert load_bfm(tmp_path / "here").z_dim == TINY.z_dim
+
+
 def test_not_a_folder_is_named(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint folder"):
         load_bfm(tmp_path / "missing")

@@ -288,7 +288,9 @@ class BaseBFM(nn.Module, abc.ABC):
         :param extra_files: further safetensors files (name -> tensors) to store alongside,
             e.g. a trainer's state for resuming.
         """
-        path = Path(path)
+        path = Path(path).resolve()  # "." has no name to build the temporary folder's from
+        if path.exists() and not path.is_dir():
+            raise CheckpointError(f"{path}: a file is there; a checkpoint is a folder")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:

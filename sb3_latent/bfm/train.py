@@ -240,6 +240,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             if step % args.log_every == 0 or step % args.eval_every == 0:
                 logger.record("time/updates", step)
                 logger.dump(step)
+    if not checkpoint_dir.exists():  # --steps 0, or a run resumed at its end: still leave a model
+        save()
     tqdm.write(f"done: {trainer.num_updates} updates in {time.time() - start:.0f} s; model at {checkpoint_dir}")
     return checkpoint_dir
 
