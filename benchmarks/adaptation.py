@@ -281,7 +281,7 @@ def read_rows(csv_path: Path) -> list[dict[str, Any]]:
 
 
 def aggregate(rows: list[dict[str, Any]], key: str = "improvement_pct", reps: int = 2000) -> dict[str, dict[int, tuple[float, float, float]]]:
-    """rliable IQM and 95% stratified-bootstrap interval of ``key`` over tasks x seeds, per
+    """rliable IQM and 95% bootstrap interval of ``key`` over tasks x seeds (the runs pooled, not stratified by task), per
     algorithm and evaluation point: ``{algo: {episodes: (iqm, low, high)}}``. Runs whose
     value is NaN (zero-shot near 0, or no latent) are left out."""
     from rliable import library as rly
@@ -424,7 +424,7 @@ def write_report(csv_path: Path, command: str) -> Path:
         f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; one torch thread per run. "
         f"{len(tasks)} tasks x {len(seeds)} seeds; CSV: `{csv_path.name}`.",
         "",
-        "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% stratified-bootstrap interval "
+        "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column.",
         "",
         "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",
