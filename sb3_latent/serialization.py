@@ -4,13 +4,22 @@ SB3's ``save`` writes every attribute that JSON cannot hold (the spaces, the pol
 learning-rate schedule, action noise, ``train_freq``...) as a cloudpickle, and its ``load``
 unpickles them: loading a zip from someone else could run their code. The algorithms here
 (LoLA, ReLA, the TD3 baselines) save those attributes as plain JSON instead (:func:`encode`):
-classes by import path, Box spaces and arrays by their values, small objects (schedules,
-action noise) by class and attributes. Their ``load`` rebuilds them (:func:`decode`) and
-passes them to SB3's as ``custom_objects``, and refuses a zip that still holds a pickled entry
-(one saved by SB3's own ``save``) unless ``custom_objects`` replaces it. The ``.pth`` parts of
-the zip are state dicts, which SB3 already reads with ``torch.load(weights_only=True)``.
+classes by import path, Box spaces, arrays and numpy scalars by their values, and a few kinds
+of small SB3 objects (schedules, action noise) by class and attributes. Their ``load``
+rebuilds them (:func:`decode`) and passes them to SB3's as ``custom_objects``, and refuses a
+zip that still holds a pickled entry (one saved by SB3's own ``save``) unless
+``custom_objects`` replaces it. The ``.pth`` parts of the zip are state dicts, which SB3
+already reads with ``torch.load(weights_only=True)``.
 
-Classes are imported only from :data:`IMPORTABLE_PACKAGES`.
+What a zip can make ``load`` do is bounded by what it can name:
+
+- a class only from a module already imported (or :data:`EXTRA_MODULES`) of
+  :data:`IMPORTABLE_PACKAGES`, named by its own ``__module__`` and ``__qualname__``, and a
+  subclass of one of :func:`_class_bases` (policies, buffers, optimisers, torch modules,
+  enums, namedtuples, numpy scalar types, reconstructible objects): never a function, never an import that runs a
+  module's ``__main__``;
+- an object (built without ``__init__``, its attributes set from the zip) only of an SB3
+  action-noise or schedule class, or of rl-zoo3's schedules.
 """
 
 from __future__ import annotations
@@ -18,10 +27,10 @@ from __future__ import annotations
 import collections
 import enum
 import functools
-import importlib
 import io
 import json
 import pathlib
+import sys
 import types
 import zipfile
 from typing import Any
@@ -29,8 +38,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-#: Top-level packages whose classes a zip may name (importing them runs no code from the zip).
+#: Top-level packages whose classes a zip may name.
 IMPORTABLE_PACKAGES = frozenset({"sb3_latent", "stable_baselines3", "sb3_contrib", "rl_zoo3", "torch", "gymnasium", "numpy"})
+#: Modules a zip may cause to be imported when they are not imported yet (rl-zoo3's schedules).
+EXTRA_MODULES = frozenset({"rl_zoo3.utils"})
 TAG = "__sb3_latent__"
 #: SB3's marker of a cloudpickled entry in the zip's ``data``.
 PICKLED = ":serialized:"
@@ -44,17 +55,52 @@ def _is_json(value: Any) -> bool:
     return True
 
 
+@functools.cache
+def _class_bases() -> tuple[type, ...]:
+    """What a class named in a zip must derive from."""
+    import torch
+    from stable_baselines3.common.buffers import BaseBuffer
+    from stable_baselines3.common.policies import BasePolicy
+
+    return (BasePolicy, BaseBuffer, torch.optim.Optimizer, torch.nn.Module, enum.Enum, tuple, np.generic, *_object_classes())
+
+
+@functools.cache
+def _object_classes() -> tuple[type, ...]:
+    """The classes whose instances are saved by attributes: SB3's action noises and schedules."""
+    from stable_baselines3.common import utils
+    from stable_baselines3.common.noise import ActionNoise
+
+    schedules = tuple(getattr(utils, name) for name in ("FloatSchedule", "ConstantSchedule", "LinearSchedule") if hasattr(utils, name))
+    return (ActionNoise, *schedules)
+
+
+def _is_object_class(cls: type) -> bool:
+    # rl-zoo3's "lin_0.001"-style schedules are small classes of its utils module.
+    return issubclass(cls, _object_classes()) or (cls.__module__ == "rl_zoo3.utils" and cls.__name__.endswith("Schedule"))
+
+
 def _class_path(cls: type) -> str:
     return f"{cls.__module__}:{cls.__qualname__}"
 
 
-def _import_class(path: str) -> Any:
+def _import_class(path: str) -> type:
+    """The class ``module:qualname``, within the bounds in the module docstring."""
     module_name, _, qualname = path.partition(":")
-    if module_name.split(".")[0] not in IMPORTABLE_PACKAGES:
+    if module_name.split(".")[0] not in IMPORTABLE_PACKAGES or "__main__" in module_name.split("."):
         raise ValueError(f"the zip names {path!r}: only classes of {sorted(IMPORTABLE_PACKAGES)} are loaded")
-    obj: Any = importlib.import_module(module_name)
+    module = sys.modules.get(module_name)
+    if module is None and module_name in EXTRA_MODULES:
+        import importlib
+
+        module = importlib.import_module(module_name)
+    if module is None:
+        raise ValueError(f"the zip names {path!r}, from a module that is not imported: import it first, or pass custom_objects")
+    obj: Any = module
     for name in qualname.split("."):
-        obj = getattr(obj, name)
+        obj = getattr(obj, name, None)
+    if not (isinstance(obj, type) and _class_path(obj) == path and (issubclass(obj, _class_bases()) or _is_object_class(obj))):
+        raise ValueError(f"the zip names {path!r}, which is not a class this loader rebuilds")
     return obj
 
 
@@ -63,13 +109,21 @@ def encode(value: Any, key: str) -> Any:
     if _is_json(value):
         return value
     if isinstance(value, type):
+        try:
+            _import_class(_class_path(value))
+        except ValueError as error:
+            raise ValueError(f"{key}: {value!r} cannot be saved without pickle ({error}); pass it as custom_objects on load") from error
         return {TAG: "class", "path": _class_path(value)}
     if isinstance(value, enum.Enum):
-        return {TAG: "enum", "path": _class_path(type(value)), "value": value.value}
+        return {TAG: "enum", "path": _class_path(type(value)), "value": encode(value.value, key)}
+    if isinstance(value, np.generic):
+        return {TAG: "scalar", "dtype": str(value.dtype), "value": value.item()}
     if isinstance(value, np.ndarray):
-        return {TAG: "ndarray", "dtype": str(value.dtype), "data": value.tolist()}
+        if value.dtype == object:
+            raise ValueError(f"{key}: an object array cannot be saved without pickle")
+        return {TAG: "ndarray", "dtype": str(value.dtype), "shape": list(value.shape), "data": value.ravel().tolist()}
     if isinstance(value, gym.spaces.Box):
-        return {TAG: "box", "dtype": str(value.dtype), "low": value.low.tolist(), "high": value.high.tolist()}
+        return {TAG: "box", "dtype": str(value.dtype), "low": encode(value.low, key), "high": encode(value.high, key)}
     if isinstance(value, tuple) and hasattr(value, "_fields"):  # a namedtuple, e.g. SB3's TrainFreq
         return {TAG: "namedtuple", "path": _class_path(type(value)), "fields": [encode(v, key) for v in value]}
     if isinstance(value, (list, tuple)):
@@ -83,7 +137,7 @@ def encode(value: Any, key: str) -> Any:
             f"{key} is a Python function ({value!r}): saving it would need pickle. Use a float or an SB3 schedule "
             "object (stable_baselines3.common.utils.LinearSchedule) instead"
         )
-    if hasattr(value, "__dict__") and type(value).__module__.split(".")[0] in IMPORTABLE_PACKAGES:
+    if _is_object_class(type(value)):
         return {TAG: "object", "path": _class_path(type(value)), "state": {k: encode(v, f"{key}.{k}") for k, v in vars(value).items()}}
     raise ValueError(f"{key}: cannot save a {type(value).__name__} without pickle")
 
@@ -100,14 +154,22 @@ def decode(value: Any) -> Any:
     if kind == "class":
         return _import_class(value["path"])
     if kind == "enum":
-        return _import_class(value["path"])(value["value"])
+        cls = _import_class(value["path"])
+        if not issubclass(cls, enum.Enum):
+            raise ValueError(f"the zip names {value['path']!r} as an enum")
+        return cls(decode(value["value"]))
+    if kind == "scalar":
+        return np.dtype(value["dtype"]).type(value["value"])
     if kind == "ndarray":
-        return np.asarray(value["data"], dtype=value["dtype"])
+        return np.asarray(value["data"], dtype=value["dtype"]).reshape(value["shape"])
     if kind == "box":
         dtype = np.dtype(value["dtype"])
-        return gym.spaces.Box(np.asarray(value["low"], dtype), np.asarray(value["high"], dtype), dtype=dtype)
+        return gym.spaces.Box(decode(value["low"]).astype(dtype), decode(value["high"]).astype(dtype), dtype=dtype)
     if kind == "namedtuple":
-        return _import_class(value["path"])(*(decode(v) for v in value["fields"]))
+        cls = _import_class(value["path"])
+        if not (issubclass(cls, tuple) and hasattr(cls, "_fields")):
+            raise ValueError(f"the zip names {value['path']!r} as a namedtuple")
+        return cls(*(decode(v) for v in value["fields"]))
     if kind in ("tuple", "list"):
         items = [decode(v) for v in value["items"]]
         return tuple(items) if kind == "tuple" else items
@@ -117,6 +179,8 @@ def decode(value: Any) -> Any:
         return {k: decode(v) for k, v in value["items"].items()}
     if kind == "object":
         cls = _import_class(value["path"])
+        if not _is_object_class(cls):
+            raise ValueError(f"the zip names {value['path']!r} as an object to rebuild")
         obj = cls.__new__(cls)
         obj.__dict__.update({k: decode(v) for k, v in value["state"].items()})
         return obj
@@ -132,8 +196,8 @@ def _read_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
         path.seek(position)
         return json.loads(text)
     path = pathlib.Path(path)
-    if not path.exists() and path.with_suffix(".zip").exists():
-        path = path.with_suffix(".zip")
+    if not path.exists() and pathlib.Path(f"{path}.zip").exists():  # as SB3 does: "model" means "model.zip"
+        path = pathlib.Path(f"{path}.zip")
     with zipfile.ZipFile(path) as archive:
         return json.loads(archive.read("data").decode())
 
@@ -153,6 +217,9 @@ class PickleFreeSaveMixin:
         skipped |= {name.split(".")[0] for name in state_dicts + torch_variables}
         originals = {key: value for key, value in vars(self).items() if key not in skipped and not _is_json(value)}
         encoded = {key: encode(value, key) for key, value in originals.items()}
+        for key, value in encoded.items():
+            if not _is_json(value):  # SB3 would pickle it: never
+                raise ValueError(f"{key}: cannot save {value!r} without pickle")
         try:
             vars(self).update(encoded)
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
@@ -170,9 +237,10 @@ class PickleFreeSaveMixin:
         pickled = sorted(k for k, v in data.items() if isinstance(v, dict) and PICKLED in v and k not in custom_objects)
         if pickled:
             raise ValueError(
-                f"{path}: the entries {pickled} are pickled (saved by SB3's own save or an older version); "
-                "they are not unpickled here. Pass replacements as custom_objects={...}, or, if you trust the file, "
-                "load it with stable_baselines3.common.base_class.BaseAlgorithm.load and save it again"
+                f"{path}: the entries {pickled} are pickled (saved by SB3's own save or an earlier version of this "
+                "package); they are not unpickled here. Pass replacements as custom_objects={...}, or, if you trust the "
+                f"file, load it once with stable_baselines3.common.base_class.BaseAlgorithm.load.__func__({cls.__name__}, path, ...) "
+                "and save it again"
             )
         rebuilt = {k: decode(v) for k, v in data.items() if isinstance(v, dict) and TAG in v and k not in custom_objects}
         return super().load(path, env=env, device=device, custom_objects={**rebuilt, **custom_objects}, **kwargs)  # type: ignore[misc]

@@ -404,3 +404,17 @@ def test_fb_loss_assembly_matches_the_literal_formula(replay, target_pessimism):
         expected = td + config.ortho_coef * ortho
         loss, *_ = trainer._fb_losses(batch, **noise)
     torch.testing.assert_close(loss, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_weight_average_follows_the_model_after_to(replay):
+    """The weight average's tensors are looked up by name: after .to(float64) (which replaces
+    every tensor's storage) the average still moves towards the model."""
+    trainer = FBTrainer(make_model(), seed=0)
+    trainer.update(replay.sample(TINY.batch_size, trainer.generator))
+    trainer.model.to(torch.float64)
+    trainer.ema_model.to(torch.float64)
+    with torch.no_grad():
+        trainer.model.forward_net.head[0].weight.add_(1.0)
+    before = trainer.ema_model.forward_net.head[0].weight.detach().clone()
+    trainer.after_update()
+    assert (trainer.ema_model.forward_net.head[0].weight - before).min() > 0

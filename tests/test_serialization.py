@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import zipfile
 
@@ -95,10 +96,52 @@ class _Payload:
         return (open, (self.path, "w"))
 
 
+@pytest.mark.parametrize(
+    "entry",
+    [
+        {"__sb3_latent__": "enum", "path": "torch:os.system", "value": "echo ran"},  # a function reached through a module
+        {"__sb3_latent__": "namedtuple", "path": "torch:os.system", "fields": ["echo ran"]},
+        {"__sb3_latent__": "class", "path": "numpy.f2py.__main__:x"},  # an import that runs a script
+        {"__sb3_latent__": "class", "path": "torch.nn:Module"},  # a class named by another path than its own
+        {"__sb3_latent__": "object", "path": "torch.nn.modules.linear:Linear", "state": {}},  # not a rebuildable object
+        {"__sb3_latent__": "enum", "path": "stable_baselines3.common.policies:BasePolicy", "value": 1},
+    ],
+)
+def test_a_zip_cannot_name_a_function_or_an_arbitrary_object(latent_env, tmp_path, entry):
+    model = LoLA("BFMPolicy", latent_env, seed=0, **TINY)
+    model.save(tmp_path / "ours.zip")
+    with zipfile.ZipFile(tmp_path / "ours.zip") as archive:
+        parts = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(parts["data"])
+    data["seed"] = entry
+    parts["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "evil.zip", "w") as archive:
+        for name, content in parts.items():
+            archive.writestr(name, content)
+    with pytest.raises(ValueError, match="the zip names"):
+        LoLA.load(tmp_path / "evil.zip", env=latent_env)
+
+
+def test_numpy_scalars_dotted_names_and_empty_arrays(latent_env, tmp_path):
+    model = LoLA("BFMPolicy", latent_env, seed=0, **TINY)
+    model.ep_success_buffer = collections.deque([np.float32(1.0), np.bool_(False)], maxlen=100)  # as SB3 stores info["is_success"]
+    model.save(tmp_path / "lola.v1.zip")
+    loaded = LoLA.load(tmp_path / "lola.v1", env=latent_env)  # "name" means "name.zip", dots and all
+    assert list(loaded.ep_success_buffer) == [1.0, False] and isinstance(loaded.ep_success_buffer[0], np.float32)
+    empty = np.zeros((0, 4), np.float32)
+    assert decode(json.loads(json.dumps(encode(empty, "x")))).shape == (0, 4)
+
+
 def test_what_cannot_be_saved_without_pickle_is_named():
     with pytest.raises(ValueError, match="learning_rate is a Python function"):
         encode(lambda progress: 0.1 * progress, "learning_rate")
     with pytest.raises(ValueError, match="only classes of"):
         decode({"__sb3_latent__": "class", "path": "os:system"})
+
+    class Local(torch.nn.Module):
+        pass
+
+    with pytest.raises(ValueError, match="activation_fn: .* cannot be saved without pickle"):
+        encode(Local, "activation_fn")
     space = gym.spaces.Box(np.array([-1.0, -np.inf], np.float32), np.array([2.0, np.inf], np.float32))
     assert decode(json.loads(json.dumps(encode(space, "space")))) == space

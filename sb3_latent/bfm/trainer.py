@@ -82,17 +82,25 @@ class BaseTrainer(abc.ABC):
         if self.ema_model is not None:
             decay = min(self.model.config.weight_ema, (1 + self.num_updates) / (10 + self.num_updates))
             with torch.no_grad():
-                torch._foreach_lerp_(*self._ema_tensors, 1.0 - decay)
+                torch._foreach_lerp_(*self._ema_tensors(), 1.0 - decay)
 
     @functools.cached_property
+    def _ema_names(self) -> tuple[list[str], list[str]]:
+        """Names of the floating-point parameters and saved buffers the weight average follows.
+        Kept once: building ``state_dict()`` at every update walks every module."""
+        saved = self.model.state_dict()
+        parameters = [name for name, p in self.model.named_parameters() if p.is_floating_point()]
+        buffers = [name for name, b in self.model.named_buffers() if name in saved and b.is_floating_point()]
+        return parameters, buffers
+
     def _ema_tensors(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """The floating-point tensors of the weight average and of the model, in matching order.
-        Built once: ``state_dict`` walks every module, and its tensors share storage with the
-        parameters and buffers, which training and ``load_state_dict`` update in place."""
+        """(weight-average tensors, model tensors) in matching order, looked up by name at each
+        call, so that they follow ``.to()`` and ``load_state_dict``."""
         assert self.ema_model is not None
-        ema_state, state = self.ema_model.state_dict(), self.model.state_dict()
-        floats = [k for k, v in state.items() if v.is_floating_point()]
-        return [ema_state[k] for k in floats], [state[k] for k in floats]
+        parameters, buffers = self._ema_names
+        pairs = [(self.ema_model.get_parameter(n), self.model.get_parameter(n)) for n in parameters]
+        pairs += [(self.ema_model.get_buffer(n), self.model.get_buffer(n)) for n in buffers]
+        return [ema for ema, _ in pairs], [tensor for _, tensor in pairs]
 
     def export_model(self) -> BaseBFM:
         """The frozen model to save: the weight average if one is kept, else the current weights."""
