@@ -244,3 +244,59 @@ class PickleFreeSaveMixin:
             )
         rebuilt = {k: decode(v) for k, v in data.items() if isinstance(v, dict) and TAG in v and k not in custom_objects}
         return super().load(path, env=env, device=device, custom_objects={**rebuilt, **custom_objects}, **kwargs)  # type: ignore[misc]
+
+
+#: The arrays of an SB3 ReplayBuffer that hold its transitions.
+REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def save_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """An SB3 ``ReplayBuffer`` (or subclass) as an ``.npz``: its filled rows and a JSON header
+    (class, sizes, write position, constructor flags); no pickle. A ``str`` or ``Path`` without
+    a suffix gets ``.npz``, as ``numpy.savez`` does."""
+    rows = buffer.buffer_size if buffer.full else buffer.pos
+    arrays = {name: getattr(buffer, name)[:rows] for name in REPLAY_ARRAYS if getattr(buffer, name, None) is not None}
+    header = {
+        "class": _class_path(type(buffer)),
+        "buffer_size": buffer.buffer_size,
+        "n_envs": buffer.n_envs,
+        "pos": buffer.pos,
+        "full": buffer.full,
+        "optimize_memory_usage": buffer.optimize_memory_usage,
+        "handle_timeout_termination": buffer.handle_timeout_termination,
+        "kwargs": buffer.constructor_kwargs() if hasattr(buffer, "constructor_kwargs") else {},
+    }
+    if isinstance(path, (str, pathlib.Path)):
+        pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, header=np.array(json.dumps(header)), **arrays)
+
+
+def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any) -> Any:
+    """The inverse of :func:`save_replay_buffer`, checked against the model's spaces; read with
+    ``allow_pickle=False``, so an SB3 pickle (``.pkl``) is refused with a clear error."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    if isinstance(path, (str, pathlib.Path)) and not pathlib.Path(path).exists() and pathlib.Path(f"{path}.npz").exists():
+        path = pathlib.Path(f"{path}.npz")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            header = json.loads(str(npz["header"]))
+            arrays = {name: npz[name] for name in npz.files if name != "header"}
+    except (ValueError, OSError, KeyError) as error:
+        raise ValueError(f"{path}: not a replay buffer saved by this package (an .npz with a header; SB3's pickles are not read): {error}") from error
+    cls = _import_class(header["class"])
+    if not issubclass(cls, ReplayBuffer):
+        raise ValueError(f"{path}: {header['class']} is not a ReplayBuffer")
+    buffer = cls(
+        header["buffer_size"], observation_space, action_space, device=device, n_envs=header["n_envs"],
+        optimize_memory_usage=header["optimize_memory_usage"], handle_timeout_termination=header["handle_timeout_termination"],
+        **header["kwargs"],
+    )
+    for name, array in arrays.items():
+        target = getattr(buffer, name, None)
+        if name not in REPLAY_ARRAYS or target is None or array.shape[1:] != target.shape[1:] or len(array) > len(target):
+            expected = None if target is None else f"[<= {len(target)}, {', '.join(map(str, target.shape[1:]))}]"
+            raise ValueError(f"{path}: array {name!r} has shape {array.shape}, expected {expected} for this model's spaces")
+        target[: len(array)] = array
+    buffer.pos, buffer.full = header["pos"], header["full"]
+    return buffer

@@ -480,20 +480,35 @@ def test_set_env_with_vec_normalize_turns_the_replay_cache_off(bfm):
     assert data.base_values is None and data.next_state_parts is None
 
 
-def test_a_replay_buffer_pickled_before_the_next_state_cache_still_loads(bfm, tmp_path):
+@pytest.mark.parametrize("steps", [40, 300])  # a buffer partly filled, and one that wrapped around
+def test_replay_buffer_files_round_trip_without_pickle(bfm, tmp_path, steps):
+    """save_replay_buffer writes an .npz read with allow_pickle=False: the same transitions, write
+    position and flags come back, and a seeded sample draws the same rows; SB3's pickle is refused."""
     import pickle
 
-    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **FAST)
-    model.learn(40)
-    state = model.replay_buffer.__getstate__()
-    for field in ("cache_next_state_parts", "next_state_parts", "_next_state_parts_fn"):
-        del state[field]  # what an older buffer held
-    old = object.__new__(type(model.replay_buffer))
-    old.__dict__.update(state)
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), buffer_size=256, **FAST)
+    model.learn(steps)
+    model.save_replay_buffer(tmp_path / "buffer")
+    other = ReLA("BFMPolicy", ENV_ID, bfm=bfm, buffer_size=256, **FAST)
+    other.load_replay_buffer(tmp_path / "buffer")
+    saved, loaded = model.replay_buffer, other.replay_buffer
+    assert type(loaded) is type(saved) and (loaded.pos, loaded.full) == (saved.pos, saved.full) and loaded.full == (steps > 256)
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(saved, name))
+    np.random.seed(0)
+    expected = saved.sample(8)
+    np.random.seed(0)
+    got = loaded.sample(8)
+    torch.testing.assert_close(got.base_values, expected.base_values, rtol=1e-5, atol=1e-6)
+
     with open(tmp_path / "buffer.pkl", "wb") as f:
-        pickle.dump(old, f)
-    model.load_replay_buffer(tmp_path / "buffer.pkl")
-    assert set(model.replay_buffer.sample(4).next_state_parts) == {"actor", "successor"}
+        pickle.dump({"not": "a buffer"}, f)
+    with pytest.raises(ValueError, match="not a replay buffer saved by this package"):
+        other.load_replay_buffer(tmp_path / "buffer.pkl")
+    wrong = ReLA("BFMPolicy", gym.make(ENV_ID), bfm=bfm, **FAST)
+    wrong.observation_space = gym.spaces.Box(-1, 1, (5,))
+    with pytest.raises(ValueError, match="'observations' has shape"):
+        wrong.load_replay_buffer(tmp_path / "buffer")
 
 
 def test_update_to_data_ratio(bfm):

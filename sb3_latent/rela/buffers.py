@@ -52,7 +52,7 @@ class BaseValueReplayBuffer(ReplayBuffer):
 
     The cache is filled lazily: :meth:`add` only counts the new rows, and the first
     :meth:`sample` that draws one of them evaluates all rows added since in batched calls of
-    the functions given to :meth:`set_cache_fns`. Without functions (e.g. a buffer just unpickled) samples carry
+    the functions given to :meth:`set_cache_fns`. Without functions (e.g. a buffer just loaded) samples carry
     ``None``; attaching them marks every stored row for recomputation, so a buffer saved with
     one task's z_r / w_r is never read with another's values.
 
@@ -159,18 +159,6 @@ class BaseValueReplayBuffer(ReplayBuffer):
             *(self.to_torch(array, copy=False) for array in data), base_values=base_values, next_state_parts=next_state_parts
         )
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        # Buffers saved before the next-state cache existed lack its fields.
-        state.setdefault("cache_next_state_parts", not state.get("optimize_memory_usage", False))
-        state.setdefault("next_state_parts", {})
-        state.setdefault("_next_state_parts_fn", None)
-        self.__dict__.update(state)
-
-    def __getstate__(self) -> dict[str, Any]:
-        # The functions are bound methods of the policy (and its BFM): never pickle them. The
-        # cached parts are recomputed on load, so they are not saved either.
-        state = self.__dict__.copy()
-        state["_base_value_fn"] = None
-        state["_next_state_parts_fn"] = None
-        state["next_state_parts"] = {}
-        return state
+    def constructor_kwargs(self) -> dict[str, Any]:
+        """The arguments beyond SB3's that rebuild this buffer (for ReLA's ``.npz`` replay-buffer files)."""
+        return {"cache_next_state_parts": self.cache_next_state_parts}

@@ -45,7 +45,7 @@ from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv
 from sb3_latent.rela.buffers import BaseValueReplayBuffer
 from sb3_latent.rela.policies import ResidualLatentPolicy, bfm_actor_kwargs
-from sb3_latent.serialization import PickleFreeSaveMixin
+from sb3_latent.serialization import PickleFreeSaveMixin, load_replay_buffer, save_replay_buffer
 
 SelfBFMAlgorithm = TypeVar("SelfBFMAlgorithm", bound="BFMAdaptationMixin")
 BFMArg = BaseBFM | str | os.PathLike | None
@@ -220,6 +220,16 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["bfm", "_zero_shot"]  # type: ignore[misc]
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """The replay buffer as an ``.npz`` (arrays and a JSON header), not SB3's pickle."""
+        assert self.replay_buffer is not None, "The replay buffer is not defined"  # type: ignore[attr-defined]
+        save_replay_buffer(self.replay_buffer, path)  # type: ignore[attr-defined]
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load a buffer written by :meth:`save_replay_buffer` (``truncate_last_traj`` concerns
+        SB3's HER buffers only, which these algorithms do not use)."""
+        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device)  # type: ignore[attr-defined]
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """Accepts a BFMLatentEnv too (its task env is used)."""
@@ -430,8 +440,8 @@ class ReLA(BFMAdaptationMixin, TD3):
         self._attach_replay_cache()
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer``; the cached base values are recomputed with this model's
-        BFM, z_r and w_r."""
+        """Load a buffer written by :meth:`save_replay_buffer`; the cached base values are
+        recomputed with this model's BFM, z_r and w_r."""
         super().load_replay_buffer(path, truncate_last_traj)
         self._attach_replay_cache()
 
