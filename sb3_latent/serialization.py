@@ -98,7 +98,8 @@ def _import_class(path: str) -> type:
         raise ValueError(f"the zip names {path!r}, from a module that is not imported: import it first, or pass custom_objects")
     obj: Any = module
     for name in qualname.split("."):
-        obj = getattr(obj, name, None)
+        # vars(), not getattr: a module's __getattr__ hook could import or run something.
+        obj = vars(obj).get(name) if hasattr(obj, "__dict__") else None
     if not (isinstance(obj, type) and _class_path(obj) == path and (issubclass(obj, _class_bases()) or _is_object_class(obj))):
         raise ValueError(f"the zip names {path!r}, which is not a class this loader rebuilds")
     return obj
@@ -256,9 +257,12 @@ def save_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase
     a suffix gets ``.npz``, as ``numpy.savez`` does."""
     rows = buffer.buffer_size if buffer.full else buffer.pos
     arrays = {name: getattr(buffer, name)[:rows] for name in REPLAY_ARRAYS if getattr(buffer, name, None) is not None}
+    if buffer.optimize_memory_usage and not buffer.full:
+        # The last transition's next observation sits in observations[pos].
+        arrays["observations"] = buffer.observations[: min(rows + 1, buffer.buffer_size)]
     header = {
         "class": _class_path(type(buffer)),
-        "buffer_size": buffer.buffer_size,
+        "buffer_size": buffer.buffer_size,  # per env, as SB3 stores it
         "n_envs": buffer.n_envs,
         "pos": buffer.pos,
         "full": buffer.full,
@@ -266,12 +270,19 @@ def save_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase
         "handle_timeout_termination": buffer.handle_timeout_termination,
         "kwargs": buffer.constructor_kwargs() if hasattr(buffer, "constructor_kwargs") else {},
     }
-    if isinstance(path, (str, pathlib.Path)):
+    contents = {"header": np.array(json.dumps(header)), **arrays}
+    if isinstance(path, (str, pathlib.Path)) and pathlib.Path(path).suffix:
+        # Exactly the path given (numpy would add .npz to e.g. CheckpointCallback's "....pkl").
         pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, header=np.array(json.dumps(header)), **arrays)
+        with open(path, "wb") as f:
+            np.savez(f, **contents)
+    else:
+        if isinstance(path, (str, pathlib.Path)):
+            pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **contents)
 
 
-def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any) -> Any:
+def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any, n_envs: int) -> Any:
     """The inverse of :func:`save_replay_buffer`, checked against the model's spaces; read with
     ``allow_pickle=False``, so an SB3 pickle (``.pkl``) is refused with a clear error."""
     from stable_baselines3.common.buffers import ReplayBuffer
@@ -287,8 +298,10 @@ def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation
     cls = _import_class(header["class"])
     if not issubclass(cls, ReplayBuffer):
         raise ValueError(f"{path}: {header['class']} is not a ReplayBuffer")
+    if header["n_envs"] != n_envs:
+        raise ValueError(f"{path}: the buffer holds transitions of {header['n_envs']} envs, but this model steps {n_envs}")
     buffer = cls(
-        header["buffer_size"], observation_space, action_space, device=device, n_envs=header["n_envs"],
+        header["buffer_size"] * header["n_envs"], observation_space, action_space, device=device, n_envs=header["n_envs"],
         optimize_memory_usage=header["optimize_memory_usage"], handle_timeout_termination=header["handle_timeout_termination"],
         **header["kwargs"],
     )

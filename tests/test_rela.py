@@ -511,6 +511,36 @@ def test_replay_buffer_files_round_trip_without_pickle(bfm, tmp_path, steps):
         wrong.load_replay_buffer(tmp_path / "buffer")
 
 
+def test_replay_buffer_files_with_two_envs_memory_optimised_and_exact_paths(bfm, tmp_path):
+    """Two envs: the per-env size and the env count come back (a 1-env model is refused);
+    optimize_memory_usage: the last transition's next observation survives; a path with a
+    suffix (CheckpointCallback's ".pkl") is written exactly there."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    two = DummyVecEnv([lambda: gym.make(ENV_ID)] * 2)
+    model = ReLA("BFMPolicy", two, bfm=bfm, buffer_size=256, **FAST)
+    model.learn(300)  # 150 steps of 2 envs: the 128-row buffer wrapped
+    model.save_replay_buffer(tmp_path / "rb_100_steps.pkl")
+    assert (tmp_path / "rb_100_steps.pkl").is_file() and not (tmp_path / "rb_100_steps.pkl.npz").exists()
+    other = ReLA("BFMPolicy", DummyVecEnv([lambda: gym.make(ENV_ID)] * 2), bfm=bfm, buffer_size=256, **FAST)
+    other.load_replay_buffer(tmp_path / "rb_100_steps.pkl")
+    assert other.replay_buffer.buffer_size == 128 and other.replay_buffer.full
+    np.testing.assert_array_equal(other.replay_buffer.observations, model.replay_buffer.observations)
+    with pytest.raises(ValueError, match="2 envs, but this model steps 1"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).load_replay_buffer(tmp_path / "rb_100_steps.pkl")
+
+    lean = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, optimize_memory_usage=True,
+                replay_buffer_kwargs={"handle_timeout_termination": False}, **FAST)
+    lean.learn(40)
+    lean.save_replay_buffer(tmp_path / "lean")
+    lean_copy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, **FAST)
+    lean_copy.load_replay_buffer(tmp_path / "lean")
+    pos = lean.replay_buffer.pos
+    np.testing.assert_array_equal(lean_copy.replay_buffer.observations[: pos + 1], lean.replay_buffer.observations[: pos + 1])
+    assert lean_copy.replay_buffer.observations[pos].any()  # the next observation of the last transition
+
+
 def test_update_to_data_ratio(bfm):
     """gradient_steps updates every train_freq env steps: UTD = gradient_steps / train_freq."""
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, train_freq=2, gradient_steps=3, policy_delay=3, **FAST)

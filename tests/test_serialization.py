@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import collections
 import json
+import sys
 import zipfile
 
 import cloudpickle
@@ -120,6 +121,22 @@ def test_a_zip_cannot_name_a_function_or_an_arbitrary_object(latent_env, tmp_pat
             archive.writestr(name, content)
     with pytest.raises(ValueError, match="the zip names"):
         LoLA.load(tmp_path / "evil.zip", env=latent_env)
+
+
+def test_a_class_lookup_never_runs_a_module_hook(monkeypatch):
+    """Names are looked up in the module's own namespace: a module-level __getattr__ (which may
+    import or compute) is never called."""
+    import types
+
+    fake = types.ModuleType("sb3_latent.fake_module")
+
+    def hook(name):
+        raise AssertionError(f"the module hook ran for {name}")
+
+    fake.__getattr__ = hook
+    monkeypatch.setitem(sys.modules, "sb3_latent.fake_module", fake)
+    with pytest.raises(ValueError, match="not a class this loader rebuilds"):
+        decode({"__sb3_latent__": "class", "path": "sb3_latent.fake_module:Anything"})
 
 
 def test_numpy_scalars_dotted_names_and_empty_arrays(latent_env, tmp_path):

@@ -85,22 +85,26 @@ class BaseTrainer(abc.ABC):
                 torch._foreach_lerp_(*self._ema_tensors(), 1.0 - decay)
 
     @functools.cached_property
-    def _ema_names(self) -> tuple[list[str], list[str]]:
-        """Names of the floating-point parameters and saved buffers the weight average follows.
-        Kept once: building ``state_dict()`` at every update walks every module."""
+    def _ema_slots(self) -> list[tuple[dict, dict, str]]:
+        """Where the weight average and the model keep each floating-point parameter and saved
+        buffer: ``(ema module's dict, model module's dict, name)``. The dicts persist through
+        ``.to()`` and ``load_state_dict`` (only their values change), and reading them is much
+        cheaper than building ``state_dict()`` at every update."""
         saved = self.model.state_dict()
-        parameters = [name for name, p in self.model.named_parameters() if p.is_floating_point()]
-        buffers = [name for name, b in self.model.named_buffers() if name in saved and b.is_floating_point()]
-        return parameters, buffers
+        slots = []
+        for prefix, module in self.model.named_modules():
+            ema_module = self.ema_model.get_submodule(prefix)  # type: ignore[union-attr]
+            for name, tensor in module._parameters.items():
+                if tensor is not None and tensor.is_floating_point():
+                    slots.append((ema_module._parameters, module._parameters, name))
+            for name, tensor in module._buffers.items():
+                if tensor is not None and tensor.is_floating_point() and (f"{prefix}.{name}" if prefix else name) in saved:
+                    slots.append((ema_module._buffers, module._buffers, name))
+        return slots
 
     def _ema_tensors(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """(weight-average tensors, model tensors) in matching order, looked up by name at each
-        call, so that they follow ``.to()`` and ``load_state_dict``."""
-        assert self.ema_model is not None
-        parameters, buffers = self._ema_names
-        pairs = [(self.ema_model.get_parameter(n), self.model.get_parameter(n)) for n in parameters]
-        pairs += [(self.ema_model.get_buffer(n), self.model.get_buffer(n)) for n in buffers]
-        return [ema for ema, _ in pairs], [tensor for _, tensor in pairs]
+        """(weight-average tensors, model tensors) in matching order, read from their modules at each call."""
+        return [ema[name] for ema, _, name in self._ema_slots], [model[name] for _, model, name in self._ema_slots]
 
     def export_model(self) -> BaseBFM:
         """The frozen model to save: the weight average if one is kept, else the current weights."""

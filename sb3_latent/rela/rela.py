@@ -229,7 +229,7 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer written by :meth:`save_replay_buffer` (``truncate_last_traj`` concerns
         SB3's HER buffers only, which these algorithms do not use)."""
-        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device)  # type: ignore[attr-defined]
+        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device, self.n_envs)  # type: ignore[attr-defined]
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """Accepts a BFMLatentEnv too (its task env is used)."""
