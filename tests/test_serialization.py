@@ -29,6 +29,18 @@ def zip_data(path) -> dict:
         return json.loads(archive.read("data"))
 
 
+def with_data_entry(source, target, key: str, value) -> None:
+    """Copy the SB3 zip ``source`` to ``target`` with ``data[key]`` set to ``value`` (a tampered file)."""
+    with zipfile.ZipFile(source) as archive:
+        parts = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(parts["data"])
+    data[key] = value
+    parts["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(target, "w") as archive:
+        for name, content in parts.items():
+            archive.writestr(name, content)
+
+
 def has_pickle(value) -> bool:
     if isinstance(value, dict):
         return PICKLED in value or any(has_pickle(v) for v in value.values())
@@ -74,14 +86,7 @@ def test_a_pickled_entry_is_refused_not_run(latent_env, tmp_path):
     model.save(tmp_path / "ours.zip")
     marker = tmp_path / "ran"
     payload = base64.b64encode(cloudpickle.dumps(_Payload(str(marker)))).decode()
-    with zipfile.ZipFile(tmp_path / "ours.zip") as archive:
-        parts = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(parts["data"])
-    data["n_trajectories"] = {":type:": "<class 'int'>", PICKLED: payload}
-    parts["data"] = json.dumps(data).encode()
-    with zipfile.ZipFile(tmp_path / "tampered.zip", "w") as archive:
-        for name, content in parts.items():
-            archive.writestr(name, content)
+    with_data_entry(tmp_path / "ours.zip", tmp_path / "tampered.zip", "n_trajectories", {":type:": "<class 'int'>", PICKLED: payload})
     with pytest.raises(ValueError, match="n_trajectories"):
         LoLA.load(tmp_path / "tampered.zip", env=latent_env)
     assert not marker.exists()
@@ -111,14 +116,7 @@ class _Payload:
 def test_a_zip_cannot_name_a_function_or_an_arbitrary_object(latent_env, tmp_path, entry):
     model = LoLA("BFMPolicy", latent_env, seed=0, **TINY)
     model.save(tmp_path / "ours.zip")
-    with zipfile.ZipFile(tmp_path / "ours.zip") as archive:
-        parts = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(parts["data"])
-    data["seed"] = entry
-    parts["data"] = json.dumps(data).encode()
-    with zipfile.ZipFile(tmp_path / "evil.zip", "w") as archive:
-        for name, content in parts.items():
-            archive.writestr(name, content)
+    with_data_entry(tmp_path / "ours.zip", tmp_path / "evil.zip", "seed", entry)
     with pytest.raises(ValueError, match="the zip names"):
         LoLA.load(tmp_path / "evil.zip", env=latent_env)
 
