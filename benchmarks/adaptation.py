@@ -43,13 +43,6 @@ FIELDS = [
 EPISODE_STEPS = 1000
 
 
-def bfm_folder(bfm: str) -> Path:
-    """The checkpoint folder of a grid's ``bfm`` key: a folder path, or a shipped model's name."""
-    from sb3_latent.bfm.pretrained import pretrained_path
-
-    return Path(bfm) if Path(bfm).is_dir() else pretrained_path(bfm)
-
-
 def searches_latents(model) -> bool:
     """Whether the model's policy is pi_z of the frozen BFM for one adapted z (LoLA, ReLA),
     as opposed to trained action-space weights (TD3(I), WSRL, ReLA-a) or a state-dependent
@@ -107,7 +100,7 @@ def build_model(spec: RunSpec):
     from sb3_latent.latent_env import BFMLatentEnv, latent_env_id
     from sb3_latent.zoo import LATENT_ACTION_ALGOS, algorithms
 
-    env = BFMLatentEnv(spec.task, bfm=bfm_folder(spec.bfm), seed=spec.seed)
+    env = BFMLatentEnv(spec.task, bfm=spec.bfm, seed=spec.seed)  # a folder or a shipped model's name
     latent = spec.algo in LATENT_ACTION_ALGOS
     params = zoo_hyperparams(spec.algo, latent_env_id(*parse_env_id(spec.task)) if latent else spec.task)
     params.pop("n_timesteps", None)
@@ -343,6 +336,7 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
     import torch
 
     from sb3_latent.bfm import infer_task_z, load_bfm
+    from sb3_latent.bfm.pretrained import bfm_folder
     from sb3_latent.data.coverage import draw_maze
     from sb3_latent.envs import parse_env_id
 

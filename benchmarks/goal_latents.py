@@ -27,7 +27,7 @@ import torch
 
 import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent.bfm import FBModel, infer_task_z, load_bfm
-from sb3_latent.bfm.pretrained import pretrained_path
+from sb3_latent.bfm.pretrained import bfm_folder
 from sb3_latent.bfm.zero_shot import evaluate_latents
 from sb3_latent.envs import TASKS, env_id, relabel
 
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> str:
     args = parser.parse_args(argv)
     if args.goals < 1:
         parser.error(f"--goals={args.goals}: expected >= 1")
-    path = Path(args.bfm) if Path(args.bfm).is_dir() else pretrained_path(args.bfm)
+    path = bfm_folder(args.bfm)
     bfm = load_bfm(path)
     if not isinstance(bfm, FBModel):
         parser.error(f"--bfm {args.bfm}: the goal latents project(B(g)) need FB's backward network B; this checkpoint holds a {type(bfm).__name__}")

@@ -27,7 +27,7 @@ import torch
 
 import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent.bfm import infer_task_z, load_bfm
-from sb3_latent.bfm.pretrained import pretrained_path
+from sb3_latent.bfm.pretrained import bfm_folder
 from sb3_latent.bfm.zero_shot import evaluate_latents
 from sb3_latent.envs import TASKS, env_id
 
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> str:
     if args.latents < 2:
         raise SystemExit(f"--latents must be at least 2, got {args.latents}")
     torch.set_num_threads(args.threads)
-    bfm = load_bfm(Path(args.bfm) if Path(args.bfm).is_dir() else pretrained_path(args.bfm))
+    bfm = load_bfm(bfm_folder(args.bfm))
 
     start = time.perf_counter()
     rows = landscape_rows(bfm, args.domain, tasks, sigmas, args.latents, args.seed)
