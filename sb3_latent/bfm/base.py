@@ -151,14 +151,13 @@ class BaseBFM(nn.Module, abc.ABC):
             raise ValueError(f"action has shape {tuple(action.shape)}: expected [{batch}, {self.action_dim}] (one per observation)")
         return action
 
-    def _z(self, z: TensorLike, batch: int | None = None) -> torch.Tensor:
-        """Latents as a tensor: one ``[d]`` for the whole batch, or ``[batch, d]``; else a clear error."""
+    def _z(self, z: TensorLike, batch: int) -> torch.Tensor:
+        """Latents as a tensor: one ``[d]`` (or ``[1, d]``) for the whole batch, or ``[batch, d]``; else a clear error."""
         z = self._as_tensor(z)
         if z.dim() == 2 and len(z) == 1:  # [1, d] broadcasts over the batch like [d]
             z = z[0]
-        if z.shape[-1:] != (self.z_dim,) or z.dim() > 2 or (z.dim() == 2 and batch is not None and len(z) != batch):
-            rows = "batch" if batch is None else batch
-            raise ValueError(f"z has shape {tuple(z.shape)}: expected [{self.z_dim}] (one latent for the batch) or [{rows}, {self.z_dim}]")
+        if z.shape[-1:] != (self.z_dim,) or z.dim() > 2 or (z.dim() == 2 and len(z) != batch):
+            raise ValueError(f"z has shape {tuple(z.shape)}: expected [{self.z_dim}] (one latent for the batch) or [{batch}, {self.z_dim}]")
         return z
 
     def _rewards(self, reward: TensorLike, batch: int) -> torch.Tensor:
