@@ -16,7 +16,7 @@ What a zip can make ``load`` do is bounded by what it can name:
 - a class only from a module already imported (or :data:`EXTRA_MODULES`) of
   :data:`IMPORTABLE_PACKAGES`, named by its own ``__module__`` and ``__qualname__``, and a
   subclass of one of :func:`_class_bases` (policies, buffers, optimisers, torch modules,
-  enums, namedtuples, numpy scalar types, reconstructible objects): never a function, never an import that runs a
+  enums, namedtuples, numpy scalar types) or a class of rebuildable objects: never a function, never an import that runs a
   module's ``__main__``;
 - an object (built without ``__init__``, its attributes set from the zip) only of an SB3
   action-noise or schedule class, or of rl-zoo3's schedules.
@@ -57,12 +57,12 @@ def _is_json(value: Any) -> bool:
 
 @functools.cache
 def _class_bases() -> tuple[type, ...]:
-    """What a class named in a zip must derive from."""
+    """What a class named in a zip must derive from (or be one of :func:`_is_object_class`'s)."""
     import torch
     from stable_baselines3.common.buffers import BaseBuffer
     from stable_baselines3.common.policies import BasePolicy
 
-    return (BasePolicy, BaseBuffer, torch.optim.Optimizer, torch.nn.Module, enum.Enum, tuple, np.generic, *_object_classes())
+    return (BasePolicy, BaseBuffer, torch.optim.Optimizer, torch.nn.Module, enum.Enum, tuple, np.generic)
 
 
 @functools.cache

@@ -558,3 +558,9 @@ def test_a_vec_env_of_latent_envs_is_refused(bfm, tmp_path):
     latent = DummyVecEnv([lambda: BFMLatentEnv(ENV_ID, tmp_path / "bfm")])
     with pytest.raises(ValueError, match="VecEnv of latent envs"):
         ReLA("BFMPolicy", latent)
+
+
+def test_a_shipped_model_is_recorded_by_name():
+    """bfm= a shipped model's name is saved as that name (the zip then loads on any install)."""
+    model = ReLA("BFMPolicy", ENV_ID, bfm="pointmass_maze_hilp", **FAST)
+    assert model.bfm_source == "pointmass_maze_hilp" and model.bfm.kind == "hilp"

@@ -287,9 +287,10 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         self.bfm_fingerprint = fingerprint
         return latent_env
 
-    def _setup_task(self) -> None:
-        """Read the BFM, w_r and z_r from the latent env and build the batch of rollout envs."""
-        latent_env = self._latent_env(self.env)
+    def _setup_task(self, latent_env: BFMLatentEnv | None = None) -> None:
+        """Read the BFM, w_r and z_r from the latent env (``latent_env`` if already checked by
+        :meth:`_latent_env`, else ``self.env``'s) and build the batch of rollout envs."""
+        latent_env = latent_env or self._latent_env(self.env)
         spec_kwargs = latent_env.task_env.spec.kwargs if latent_env.task_env.spec is not None else {}
         task_kwargs = {k: v for k, v in spec_kwargs.items() if k not in _NON_TASK_KWARGS}
         rollout_env = gym.make_vec(latent_env.task_id, num_envs=self.n_trajectories, **task_kwargs)
@@ -320,9 +321,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``; an env on another BFM than the model's is refused before anything changes."""
         env = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)
-        self._latent_env(env)
+        latent_env = self._latent_env(env)
         super().set_env(env, force_reset=force_reset)
-        self._setup_task()
+        self._setup_task(latent_env)
 
     def set_random_seed(self, seed: int | None = None) -> None:
         super().set_random_seed(seed)

@@ -39,7 +39,7 @@ from torch.nn import functional as F
 
 from sb3_latent.bfm.base import BaseBFM, CheckpointError, bfm_fingerprint, load_bfm
 from sb3_latent.bfm.nn import project_to_cap
-from sb3_latent.bfm.pretrained import PRETRAINED_DIR, bfm_folder, default_pretrained_name, load_pretrained
+from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv
@@ -145,9 +145,9 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         bfm = self.bfm
         if isinstance(bfm, (str, os.PathLike)):
             folder = bfm_folder(bfm)
-            # A shipped model is recorded by name, a folder by its absolute path: load() then
-            # works from any working directory.
-            self.bfm_source = str(bfm) if folder.parent == PRETRAINED_DIR and str(bfm) == folder.name else str(folder.resolve())
+            # A shipped model (bfm_folder found it by name) is recorded by name, a folder by its
+            # absolute path: load() then works from any working directory.
+            self.bfm_source = str(bfm) if folder != pathlib.Path(bfm) else str(folder.resolve())
             bfm = load_bfm(folder)
         elif bfm is None:
             if self.bfm_source is not None:
