@@ -90,3 +90,37 @@ def test_resuming_never_loses_what_was_saved(dataset, tmp_path):
     with pytest.raises(ValueError, match="onto itself"):
         export_model(out / "checkpoint", out / "checkpoint")
     assert (out / "checkpoint" / "trainer.safetensors").is_file()
+
+
+def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
+    """--init-from starts a new run from another run's checkpoint: same weights and update
+    count, the --set changes in its config,
+    the parent untouched; an architecture change or a folder without trainer state is refused;
+    the fork resumes with its own command plus --resume."""
+    from safetensors.torch import load_file
+
+    parent = tmp_path / "parent"
+    train(dataset, parent, 20)
+    parent_state = load_file(str(parent / "checkpoint" / "trainer.safetensors"))
+    fork = tmp_path / "fork"
+    fork_args = ("--init-from", str(parent / "checkpoint"), "--set", "discount=0.998", "--set", "lr_forward=1e-4")
+    train(dataset, fork, 20, *fork_args)  # nothing to train: the fork's checkpoint is the parent's state with the new config
+    forked = load_bfm(fork / "checkpoint")
+    assert forked.config.discount == 0.998 and forked.config.lr_forward == 1e-4 and forked.config.hidden_dim == 32
+    fork_state = load_file(str(fork / "checkpoint" / "trainer.safetensors"))
+    assert int(fork_state["num_updates"]) == 20
+    for key, value in parent_state.items():
+        assert (fork_state[key] == value).all(), key
+    assert (fork / "command.txt").read_text().startswith(f"# initialised from {parent / 'checkpoint'} at 20 updates")
+
+    train(dataset, fork, 40, *fork_args, "--resume")
+    with (fork / "zero_shot.csv").open() as f:
+        assert [r["updates"] for r in csv.DictReader(f)] == ["40", "40"]  # the fork's own curve
+    assert load_bfm(fork / "checkpoint").config.discount == 0.998
+    assert load_bfm(parent / "checkpoint").config.discount == 0.99  # the parent is never written
+
+    with pytest.raises(SystemExit, match=r"not the architecture: \{'hidden_dim': \(32, 64\)\}"):
+        train(dataset, tmp_path / "wider", 40, "--init-from", str(parent / "checkpoint"), "--set", "hidden_dim=64")
+    export_model(parent / "checkpoint", tmp_path / "frozen")
+    with pytest.raises(SystemExit, match="--init-from: .*frozen has no trainer state"):
+        train(dataset, tmp_path / "from_export", 40, "--init-from", str(tmp_path / "frozen"))

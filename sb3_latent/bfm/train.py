@@ -11,6 +11,13 @@ logs of every loss under ``logs/``, and ``zero_shot.csv``, the zero-shot return 
 evaluation tasks along training. Run the same command with ``--resume`` to continue a killed
 run from its last checkpoint (or a finished one to a larger ``--steps``): the earlier CSV log is
 kept as ``logs/progress_until_<updates>.csv`` and ``command.txt`` lists every command of the run.
+
+``--init-from RUN/checkpoint`` starts a new run (in another ``--out``) from a checkpoint's
+weights and trainer state with changed training hyperparameters (``--set discount=0.998``,
+learning rates, ...): a curriculum on a trained model, e.g. a longer horizon once value has
+spread through nearby states. The update count goes on from the checkpoint's, so ``--steps``
+is the total; a changed architecture field is refused. To continue such a run after a kill,
+repeat its command with ``--resume``.
 """
 
 from __future__ import annotations
@@ -78,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, required=True, help="total gradient updates (a resumed run continues up to it)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    parser.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CHECKPOINT",
+        help="start from another run's checkpoint (weights, targets, optimisers, random state, update count) with the --set changes; "
+        "with --resume it is only read while OUT has no checkpoint yet",
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
@@ -134,6 +148,26 @@ def _unused_name(path: Path) -> Path:
     return candidate
 
 
+#: Config fields that shape the networks: ``--init-from`` cannot change them.
+ARCHITECTURE_FIELDS = (
+    "z_dim", "hidden_dim", "embedding_dim", "backward_hidden_dim", "backward_layers", "feature_hidden_dim", "feature_layers", "codebook_size", "basis_dim",
+)
+
+
+def _restore(
+    model_cls: type[BaseBFM], trainer_cls: type[BaseTrainer], checkpoint: Path, exported: BaseBFM, config: Any, args: argparse.Namespace, replay: OfflineReplay
+) -> tuple[BaseBFM, BaseTrainer]:
+    """A model built with ``config`` and its trainer, in the state saved in ``checkpoint``."""
+    from safetensors.torch import load_file
+
+    if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
+        raise SystemExit(f"{checkpoint}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
+    model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(args.device)
+    trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
+    trainer.load_state_tensors(load_file(str(checkpoint / TRAINER_FILE)), source=str(checkpoint / TRAINER_FILE))
+    return model, trainer
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> Path:
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
@@ -147,7 +181,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     recover_interrupted_save(checkpoint_dir)
     if checkpoint_dir.exists() and not args.resume:
         raise SystemExit(f"{checkpoint_dir} exists: pass --resume to continue that run, or choose another --out")
-    if args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
+    # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
+    init_from = Path(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
+    if init_from is not None and not (init_from / TRAINER_FILE).is_file():
+        what = "has no trainer state (an exported model holds no optimiser or target state)" if init_from.exists() else "does not exist"
+        raise SystemExit(f"--init-from: {init_from} {what}; give a run's checkpoint folder (RUN/checkpoint)")
+    if init_from is None and args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
         what = "has no trainer state (an exported model cannot be resumed)" if checkpoint_dir.exists() else "does not exist"
         raise SystemExit(f"--resume: {checkpoint_dir} {what}; check --out, or start a new run without --resume")
 
@@ -169,7 +208,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         observation=data["observation"], action=data["action"], next_observation=data["next_observation"], next_physics=data["next_physics"]
     ).subsample(args.inference_buffer_size, seed=args.seed)
 
-    if args.resume:
+    if args.resume and init_from is None:
         exported = load_bfm(checkpoint_dir, expected_kind=model_cls.kind)
         # "The same command with --resume" is the way to resume: its --set must agree with the
         # checkpoint's config, which the resumed run keeps.
@@ -177,13 +216,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if changed:
             was = {k: getattr(exported.config, k) for k in changed}
             raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
-        model = model_cls(exported.obs_dim, exported.action_dim, exported.config, domain=args.domain, preset=exported.preset).to(args.device)
-        trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
-        from safetensors.torch import load_file
-
-        trainer.load_state_tensors(load_file(str(checkpoint_dir / TRAINER_FILE)), source=str(checkpoint_dir / TRAINER_FILE))
-        if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
-            raise SystemExit(f"{checkpoint_dir}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
+        model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
+    elif init_from is not None:
+        exported = load_bfm(init_from, expected_kind=model_cls.kind)
+        config = dataclasses.replace(exported.config, **overrides)
+        changed = {name: (getattr(exported.config, name), getattr(config, name)) for name in ARCHITECTURE_FIELDS if hasattr(config, name)}
+        changed = {name: pair for name, pair in changed.items() if pair[0] != pair[1]}
+        if changed:
+            raise SystemExit(f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, asked)")
+        model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
@@ -191,7 +232,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     model.set_inference_buffer(buffer)
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m sb3_latent.bfm.train " + shlex.join(argv) + "\n"
-    if trainer.num_updates:
+    if init_from is not None:
+        command = f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n" + command
+    elif trainer.num_updates:
         # A resumed run keeps what the interrupted one wrote: its commands, and its CSV log
         # (SB3's CSV writer truncates the file it opens), moved aside under its last update.
         earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else "# (no command.txt was found)\n"
