@@ -1,7 +1,9 @@
 """The pretraining CLI end to end: logs, checkpoints, zero-shot curve, resume, export."""
 
 import csv
+import dataclasses
 from pathlib import Path
+from unittest import mock
 
 import pytest
 
@@ -93,34 +95,61 @@ def test_resuming_never_loses_what_was_saved(dataset, tmp_path):
 
 
 def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
-    """--init-from starts a new run from another run's checkpoint: same weights and update
-    count, the --set changes in its config,
-    the parent untouched; an architecture change or a folder without trainer state is refused;
-    the fork resumes with its own command plus --resume."""
-    from safetensors.torch import load_file
+    """--init-from starts a new run from another run's checkpoint: its update count goes on,
+    the --set changes reach the config and the optimisers, the parent's files stay as they
+    were; an architecture change, a weight average switched on or off, a --steps the parent
+    already has, a folder without trainer state or an --out inside the parent are refused; a
+    fork killed before its first checkpoint restarts with --resume and keeps what it wrote."""
+    import argparse
+
+    from sb3_latent.bfm.buffer import OfflineReplay
+    from sb3_latent.bfm.fb import FBModel as FB, FBTrainer
+    from sb3_latent.bfm.train import _restore, load_dataset
 
     parent = tmp_path / "parent"
     train(dataset, parent, 20)
-    parent_state = load_file(str(parent / "checkpoint" / "trainer.safetensors"))
+    parent_files = {path: path.read_bytes() for path in (parent / "checkpoint").iterdir()}
     fork = tmp_path / "fork"
     fork_args = ("--init-from", str(parent / "checkpoint"), "--set", "discount=0.998", "--set", "lr_forward=1e-4")
-    train(dataset, fork, 20, *fork_args)  # nothing to train: the fork's checkpoint is the parent's state with the new config
+    train(dataset, fork, 40, *fork_args)
+    assert {path: path.read_bytes() for path in (parent / "checkpoint").iterdir()} == parent_files
     forked = load_bfm(fork / "checkpoint")
     assert forked.config.discount == 0.998 and forked.config.lr_forward == 1e-4 and forked.config.hidden_dim == 32
-    fork_state = load_file(str(fork / "checkpoint" / "trainer.safetensors"))
-    assert int(fork_state["num_updates"]) == 20
-    for key, value in parent_state.items():
-        assert (fork_state[key] == value).all(), key
-    assert (fork / "command.txt").read_text().startswith(f"# initialised from {parent / 'checkpoint'} at 20 updates")
-
-    train(dataset, fork, 40, *fork_args, "--resume")
     with (fork / "zero_shot.csv").open() as f:
         assert [r["updates"] for r in csv.DictReader(f)] == ["40", "40"]  # the fork's own curve
-    assert load_bfm(fork / "checkpoint").config.discount == 0.998
-    assert load_bfm(parent / "checkpoint").config.discount == 0.99  # the parent is never written
+    assert (fork / "command.txt").read_text().startswith(f"# initialised from {parent / 'checkpoint'} at 20 updates")
+
+    # What the fork starts from: the parent's state, with the new learning rate in the optimiser.
+    data = load_dataset([str(dataset)], None, "pointmass_maze")
+    replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
+    exported = load_bfm(parent / "checkpoint")
+    args = argparse.Namespace(domain="pointmass_maze", seed=0, compile=False, precision="fp32", device="cpu")
+    config = dataclasses.replace(exported.config, discount=0.998, lr_forward=1e-4)
+    _, trainer = _restore(FB, FBTrainer, parent / "checkpoint", exported, config, args, replay)
+    assert trainer.num_updates == 20 and [g["lr"] for g in trainer.fb_optimizer.param_groups] == [1e-4, exported.config.lr_backward]
 
     with pytest.raises(SystemExit, match=r"not the architecture: \{'hidden_dim': \(32, 64\)\}"):
         train(dataset, tmp_path / "wider", 40, "--init-from", str(parent / "checkpoint"), "--set", "hidden_dim=64")
+    with pytest.raises(SystemExit, match="weight_ema 0.999 -> 0.0 turns the weight average on or off"):
+        train(dataset, tmp_path / "no_ema", 40, "--init-from", str(parent / "checkpoint"), "--set", "weight_ema=0")
+    with pytest.raises(SystemExit, match="--steps 20 is the total update count"):
+        train(dataset, tmp_path / "short", 20, "--init-from", str(parent / "checkpoint"))
+    with pytest.raises(SystemExit, match="is a run folder, not its checkpoint"):
+        train(dataset, tmp_path / "from_run", 40, "--init-from", str(parent))
     export_model(parent / "checkpoint", tmp_path / "frozen")
     with pytest.raises(SystemExit, match="--init-from: .*frozen has no trainer state"):
         train(dataset, tmp_path / "from_export", 40, "--init-from", str(tmp_path / "frozen"))
+    with pytest.raises(SystemExit, match="is a model's checkpoint folder"):
+        train(dataset, parent / "checkpoint", 40, "--init-from", str(parent / "checkpoint"))
+    assert {path: path.read_bytes() for path in (parent / "checkpoint").iterdir()} == parent_files
+
+    # A fork killed before its first checkpoint: the restart keeps the first attempt's command and log.
+    killed = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt), mock.patch.object(FB, "save", side_effect=KeyboardInterrupt):
+        train(dataset, killed, 40, *fork_args)
+    first_log = (killed / "logs" / "progress.csv").read_text()
+    train(dataset, killed, 40, *fork_args, "--resume")
+    assert (killed / "logs" / "progress_until_20.csv").read_text() == first_log
+    commands = (killed / "command.txt").read_text().splitlines()
+    assert [line.startswith("# initialised from") for line in commands] == [True, False, True, False]
+    assert load_bfm(killed / "checkpoint").config.discount == 0.998

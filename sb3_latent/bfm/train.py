@@ -37,7 +37,7 @@ import torch
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
 
-from sb3_latent.bfm.base import BaseBFM, InferenceBuffer, load_bfm, recover_interrupted_save
+from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, load_bfm, recover_interrupted_save
 from sb3_latent.bfm.buffer import OfflineReplay
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
@@ -164,7 +164,10 @@ def _restore(
         raise SystemExit(f"{checkpoint}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
     model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(args.device)
     trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
-    trainer.load_state_tensors(load_file(str(checkpoint / TRAINER_FILE)), source=str(checkpoint / TRAINER_FILE))
+    try:
+        trainer.load_state_tensors(load_file(str(checkpoint / TRAINER_FILE)), source=str(checkpoint / TRAINER_FILE))
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
     return model, trainer
 
 
@@ -184,8 +187,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
     init_from = Path(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
     if init_from is not None and not (init_from / TRAINER_FILE).is_file():
-        what = "has no trainer state (an exported model holds no optimiser or target state)" if init_from.exists() else "does not exist"
-        raise SystemExit(f"--init-from: {init_from} {what}; give a run's checkpoint folder (RUN/checkpoint)")
+        if (init_from / "checkpoint" / TRAINER_FILE).is_file():
+            what = f"is a run folder, not its checkpoint: pass {init_from / 'checkpoint'}"
+        elif init_from.exists():
+            what = "has no trainer state (an exported model holds no optimiser or target state); give a run's checkpoint folder (RUN/checkpoint)"
+        else:
+            what = "does not exist; give a run's checkpoint folder (RUN/checkpoint)"
+        raise SystemExit(f"--init-from: {init_from} {what}")
+    # The run writes command.txt and config.json into OUT: never into a model's own folder.
+    if (out / "model.safetensors").exists() or (init_from is not None and init_from.resolve() in (out.resolve(), *out.resolve().parents)):
+        raise SystemExit(f"--out {out} is a model's checkpoint folder (or inside one): choose a new folder for the run")
     if init_from is None and args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
         what = "has no trainer state (an exported model cannot be resumed)" if checkpoint_dir.exists() else "does not exist"
         raise SystemExit(f"--resume: {checkpoint_dir} {what}; check --out, or start a new run without --resume")
@@ -218,13 +229,21 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
         model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
     elif init_from is not None:
-        exported = load_bfm(init_from, expected_kind=model_cls.kind)
+        try:
+            exported = load_bfm(init_from, expected_kind=model_cls.kind)
+        except CheckpointError as error:
+            raise SystemExit(f"--init-from: {error}") from error
         config = dataclasses.replace(exported.config, **overrides)
         changed = {name: (getattr(exported.config, name), getattr(config, name)) for name in ARCHITECTURE_FIELDS if hasattr(config, name)}
         changed = {name: pair for name, pair in changed.items() if pair[0] != pair[1]}
         if changed:
             raise SystemExit(f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, asked)")
+        if (exported.config.weight_ema > 0) != (config.weight_ema > 0):
+            # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
+            raise SystemExit(f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight average on or off; keep it > 0 or 0")
         model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
+        if args.steps <= trainer.num_updates:
+            raise SystemExit(f"--steps {args.steps} is the total update count, and {init_from} already has {trainer.num_updates}: ask for more")
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
@@ -232,16 +251,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     model.set_inference_buffer(buffer)
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m sb3_latent.bfm.train " + shlex.join(argv) + "\n"
+    # A restarted or resumed run keeps what an interrupted one wrote in OUT: its commands, and
+    # its CSV log (SB3's CSV writer truncates the file it opens), moved aside under this run's first update.
+    earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else ""
     if init_from is not None:
-        command = f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n" + command
+        earlier += f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n"
     elif trainer.num_updates:
-        # A resumed run keeps what the interrupted one wrote: its commands, and its CSV log
-        # (SB3's CSV writer truncates the file it opens), moved aside under its last update.
-        earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else "# (no command.txt was found)\n"
-        command = earlier + f"# resumed at {trainer.num_updates} updates:\n" + command
-        previous_log = out / "logs" / "progress.csv"
-        if previous_log.exists():
-            previous_log.rename(_unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
+        earlier = (earlier or "# (no command.txt was found)\n") + f"# resumed at {trainer.num_updates} updates:\n"
+    command = earlier + command
+    previous_log = out / "logs" / "progress.csv"
+    if previous_log.exists():
+        previous_log.rename(_unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
     (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
