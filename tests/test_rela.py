@@ -195,6 +195,18 @@ def test_z_changes_only_through_the_actor_step(bfm):
     assert not np.array_equal(model.z, model.z_r)
 
 
+def test_training_mode_reaches_every_actor_and_critic_module(bfm):
+    """set_training_mode sets the flag of every module of the actor and the critic, as
+    nn.Module.train() would, for both adaptation modes; the critic targets stay in eval mode."""
+    for adapt in ("z", "actor"):
+        policy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, adapt=adapt, **FAST).policy
+        modules = [*policy.actor.modules(), *policy.critic.modules()]
+        for mode in (True, False, True):
+            policy.set_training_mode(mode)
+            assert policy.training is mode and all(module.training is mode for module in modules)
+            assert not any(module.training for module in policy.critic_target.modules())
+
+
 def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, critic_warmup_steps=60, action_noise=noise(), **FAST)
     critic_before = [p.clone() for p in model.critic.parameters()]
