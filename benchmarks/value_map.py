@@ -1,0 +1,106 @@
+"""Where does a BFM's value reach? Maps of Q(s, pi_z(s), z) = F(s, pi_z(s), z)^T z over the maze.
+
+For each pointmass reach task, the zero-shot latent z_r is inferred from the task reward and
+the model's own value of its own policy, F(s, pi_{z_r}(s), z_r)^T z_r (for FB; psi^T w_r up to
+scale for the others), is drawn over a grid of positions at zero velocity, with the maze walls
+and the task start box. A task is in reach of pi_{z_r} only if the value rises from the start
+box towards the target, through the doorways: a value confined to the target's room (or to its
+neighbours) is why a policy stays where it starts.
+
+Usage::
+
+    python benchmarks/value_map.py [--bfm pointmass_maze_fb] [--grid 57] [--out benchmarks/results/value_map.png]
+
+It prints, per task, the mean value in each room (free-space grid points), and writes the PNG
+and that table (as ``.md`` next to it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import sb3_latent  # noqa: E402,F401  (registers the ids)
+from sb3_latent.bfm import infer_task_z, load_bfm  # noqa: E402
+from sb3_latent.bfm.pretrained import bfm_folder  # noqa: E402
+from sb3_latent.envs import env_id  # noqa: E402
+from sb3_latent.envs.pointmass import (  # noqa: E402
+    JOINT_LIMIT,
+    ROOM_NAMES,
+    TASK_START_HIGH,
+    TASK_START_LOW,
+    WALL_HALF_LENGTH,
+    WALL_HALF_THICKNESS,
+    in_free_space,
+    room_of,
+)
+
+REACH_TASKS = ("reach_top_left", "reach_top_right", "reach_bottom_left", "reach_bottom_right")
+
+
+@torch.no_grad()
+def value_grid(bfm, task: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions ``[n, n, 2]``, row 0 at the top; values ``[n, n]``, NaN inside walls) of
+    Q(s, pi_{z_r}(s), z_r) at zero velocity."""
+    axis = np.linspace(-JOINT_LIMIT, JOINT_LIMIT, n)
+    xy = np.stack(np.meshgrid(axis, axis[::-1]), axis=-1)
+    obs = np.concatenate([xy.reshape(-1, 2), np.zeros((n * n, 2))], axis=1).astype(np.float32)
+    z = infer_task_z(bfm, env_id("pointmass_maze", task)).reshape(1, -1).expand(n * n, -1)
+    action = bfm.act(obs, z)
+    value = (bfm.successor_features(obs, action, z) * z).sum(-1).reshape(n, n).cpu().numpy()
+    return xy, np.where(in_free_space(xy), value, np.nan)
+
+
+def draw_walls(ax) -> None:
+    reach, half = WALL_HALF_LENGTH, WALL_HALF_THICKNESS
+    for x0, y0, w, h in ((-reach, -half, 2 * reach, 2 * half), (-half, -reach, 2 * half, 2 * reach)):
+        ax.add_patch(plt.Rectangle((x0, y0), w, h, color="black"))
+    low, high = TASK_START_LOW, TASK_START_HIGH
+    ax.add_patch(plt.Rectangle(tuple(low), *(high - low), fill=False, edgecolor="white", linestyle="--", label="task start"))
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model's name or a checkpoint folder")
+    parser.add_argument("--grid", type=int, default=57, help="grid points per axis")
+    parser.add_argument("--out", default="benchmarks/results/value_map.png")
+    args = parser.parse_args(argv)
+    bfm = load_bfm(bfm_folder(args.bfm))
+    if bfm.domain not in (None, "pointmass_maze"):
+        raise SystemExit(f"--bfm {args.bfm}: a {bfm.domain} model; the value map is drawn over the pointmass maze")
+    lines = [f"Q(s, pi_z_r(s), z_r) of `{args.bfm}` at zero velocity, mean over each room's free-space grid points:", ""]
+    lines += ["| task | " + " | ".join(ROOM_NAMES) + " |", "|---|" + "---:|" * len(ROOM_NAMES)]
+    fig, axes = plt.subplots(1, len(REACH_TASKS), figsize=(4.2 * len(REACH_TASKS), 4), constrained_layout=True)
+    for ax, task in zip(axes, REACH_TASKS):
+        xy, value = value_grid(bfm, task, args.grid)
+        rooms = room_of(xy)
+        lines.append(f"| {task} | " + " | ".join(f"{np.nanmean(np.where(rooms == r, value, np.nan)):.0f}" for r in range(len(ROOM_NAMES))) + " |")
+        image = ax.imshow(value, extent=(-JOINT_LIMIT, JOINT_LIMIT, -JOINT_LIMIT, JOINT_LIMIT), cmap="viridis")
+        draw_walls(ax)
+        ax.set_title(task)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(image, ax=ax, shrink=0.8)
+    axes[0].legend(loc="lower left", fontsize=8)
+    fig.suptitle(f"Q(s, pi_z_r(s), z_r) of {args.bfm}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=80)
+    command = shlex.join(["python", "benchmarks/value_map.py", *(argv if argv is not None else sys.argv[1:])])
+    lines += ["", f"Map: `{args.out}`. Command: `{command}`"]
+    text = "\n".join(lines) + "\n"
+    Path(args.out).with_suffix(".md").write_text(f"# Value map of `{args.bfm}`\n\n![value map]({Path(args.out).name})\n\n" + text)
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()
