@@ -227,9 +227,8 @@ class ResidualLatentPolicy(BasePolicy):
         self.critic_target = self._make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
-        # Gathered once: the Polyak step, the actor step's requires_grad switches and the mode switches run at every update.
+        # Gathered once: the Polyak step and the actor step's requires_grad switches run at every update.
         self.critic_parameters = list(self.critic.parameters())
-        self._mode_modules = [*self.actor.modules(), *self.critic.modules()]
         self.critic_soft_update = SoftUpdate((self.critic_target, self.critic))
         self.actor.optimizer = self.optimizer_class(self.actor.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
@@ -328,12 +327,11 @@ class ResidualLatentPolicy(BasePolicy):
         return self.actor(observation)
 
     def set_training_mode(self, mode: bool) -> None:
-        # SB3 calls this before every action and every update, so the mode flips twice per env
-        # step; nn.Module.train() would walk the module tree each time. Setting the flag of the
-        # actor's and the critic's modules from a list gathered once does the same.
+        # SB3 calls this before every action and every update; nn.Module.train() walks all
+        # submodules, so skip it when the mode does not change (no layer here depends on it).
         if mode != self.training:
-            for module in self._mode_modules:
-                module.training = mode
+            self.actor.set_training_mode(mode)
+            self.critic.set_training_mode(mode)
             self.training = mode
 
 
