@@ -405,8 +405,8 @@ def write_report(csv_path: Path, command: str) -> Path:
     """The markdown table (IQM improvement and return per algorithm and evaluation point) and
     the two plots (paper Figure 4 top and bottom); variants run on part of the grid get a third
     plot and a table beside their base algorithm on the same runs. Text written by hand after
-    :data:`HAND_WRITTEN_MARKER` in an existing report is kept; an existing report without the
-    marker that differs from the new one is renamed ``adaptation.earlier.md``, never overwritten."""
+    :data:`HAND_WRITTEN_MARKER` (which ends every report) in an existing report is kept; an
+    existing report without the marker is renamed ``adaptation.earlier.md``, never overwritten."""
     all_rows = read_rows(csv_path)
     full, variants = split_variants(all_rows)
     rows = [r for r in all_rows if r["algo"] in full]
@@ -460,12 +460,13 @@ def write_report(csv_path: Path, command: str) -> Path:
         if png is not None:
             lines += ["", f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:", "", f"![trajectories]({png.name})"]
     report = out_dir / "adaptation.md"
-    text = "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n\n"
+    hand_written = HAND_WRITTEN_MARKER + "\n"
     if report.exists():
         earlier = report.read_text()
         if HAND_WRITTEN_MARKER in earlier:
-            text += "\n" + earlier[earlier.index(HAND_WRITTEN_MARKER) :]
-        elif earlier != text:
+            hand_written = earlier[earlier.index(HAND_WRITTEN_MARKER) :]
+        else:
             # A report edited by hand without the marker: keep it beside the new one, never overwrite it.
             earlier_copy = report.with_name("adaptation.earlier.md")
             n = 1
@@ -474,7 +475,8 @@ def write_report(csv_path: Path, command: str) -> Path:
                 earlier_copy = report.with_name(f"adaptation.earlier_{n}.md")
             report.rename(earlier_copy)
             print(f"kept the earlier report as {earlier_copy}")
-    report.write_text(text)
+    # The marker ends every report, so the next rewrite keeps whatever is written below it.
+    report.write_text(text + hand_written)
     return report
 
 

@@ -81,6 +81,7 @@ def profile_update(updates: int = 30) -> None:
     matmul = sum(e.self_cpu_time_total for e in events if e.key in MATMUL_OPS) / updates / 1e3
     total = sum(e.self_cpu_time_total for e in events) / updates / 1e3
     print(f"one update: {per_update * 1e3:.1f} ms ({1 / per_update:.1f} updates/s), {flops / 1e9:.2f} GFLOP of matmuls")
+    # The profiler's own overhead per kernel call inflates the total (and the small kernels' share) above the unprofiled time.
     print(f"profiled: {total:.1f} ms per update, of which matmul kernels {matmul:.1f} ms ({flops / 1e9 / (matmul / 1e3):.0f} GFLOP/s in them)")
     print("largest other kernels, ms per update:")
     others = sorted((e for e in events if e.key not in MATMUL_OPS), key=lambda e: -e.self_cpu_time_total)[:10]
@@ -123,14 +124,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed windows per row (the median is printed)")
     parser.add_argument("--models", default=",".join(MODELS))
     parser.add_argument("--skip-paper", action="store_true", help="leave out the (slow) paper presets")
-    parser.add_argument("--profile", action="store_true", help="take one FB update at the comparison config apart instead")
+    parser.add_argument("--profile", action="store_true", help="take one FB update at the comparison config apart instead (uses --threads only)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")
     if args.profile:
-        print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")
         profile_update()
         return
-    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")
     print("| model | config | batch | hidden | d | compiled | fp32 matmul precision | updates/s |")
     print("|---|---|---|---|---|---|---|---|")
     rows = []

@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--grid", type=int, default=57, help="grid points per axis")
     parser.add_argument("--out", default="benchmarks/results/value_map.png")
     args = parser.parse_args(argv)
+    if args.grid < 2:
+        raise SystemExit(f"--grid {args.grid}: expected at least 2 points per axis")
     bfm = load_bfm(bfm_folder(args.bfm))
     if bfm.domain not in (None, "pointmass_maze"):
         raise SystemExit(f"--bfm {args.bfm}: a {bfm.domain} model; the value map is drawn over the pointmass maze")
@@ -84,7 +86,8 @@ def main(argv: list[str] | None = None) -> str:
         xy, value = value_grid(bfm, task, args.grid)
         rooms = room_of(xy)
         lines.append(f"| {task} | " + " | ".join(f"{np.nanmean(np.where(rooms == r, value, np.nan)):.0f}" for r in range(len(ROOM_NAMES))) + " |")
-        image = ax.imshow(value, extent=(-JOINT_LIMIT, JOINT_LIMIT, -JOINT_LIMIT, JOINT_LIMIT), cmap="viridis")
+        edge = JOINT_LIMIT * (1 + 1 / (args.grid - 1))  # pixels centred on the grid points
+        image = ax.imshow(value, extent=(-edge, edge, -edge, edge), cmap="viridis")
         draw_walls(ax)
         ax.set_title(task)
         ax.set_xticks([])

@@ -45,8 +45,8 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
 
     report = out / "adaptation.md"
     generated = report.read_text()
-    marker = load_benchmark().HAND_WRITTEN_MARKER
-    report.write_text(generated + marker + "\n## Reading\nnotes written by hand\n")
+    assert generated.endswith(load_benchmark().HAND_WRITTEN_MARKER + "\n")  # a report is born with the marker
+    report.write_text(generated + "\n## Reading\nnotes written by hand\n")
     result = run(out, bfm_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "4 of 4 runs already in" in result.stdout
@@ -54,6 +54,7 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
         assert len(list(csv.DictReader(f))) == 8
     # The rewritten report keeps what was written by hand after the marker, once.
     assert report.read_text().count("notes written by hand") == 1 and "| lola | 0 |" in report.read_text()
+    assert not list(out.glob("adaptation.earlier*"))
 
     # A report edited by hand without the marker is kept beside the new one, not overwritten.
     report.write_text("edited by hand\n")

@@ -141,6 +141,10 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
         train(dataset, tmp_path / "from_export", 40, "--init-from", str(tmp_path / "frozen"))
     with pytest.raises(SystemExit, match="is a model's checkpoint folder"):
         train(dataset, parent / "checkpoint", 40, "--init-from", str(parent / "checkpoint"))
+    with pytest.raises(SystemExit, match="is a model's checkpoint folder"):
+        train(dataset, parent / "checkpoint" / "nested", 40, "--init-from", str(parent / "checkpoint"))
+    with pytest.raises(SystemExit, match="is OUT's own checkpoint"):
+        train(dataset, parent, 40, "--init-from", str(parent / "checkpoint"), "--resume")
     assert {path: path.read_bytes() for path in (parent / "checkpoint").iterdir()} == parent_files
 
     # A fork killed before its first checkpoint: the restart keeps the first attempt's command and log.
@@ -150,6 +154,28 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     first_log = (killed / "logs" / "progress.csv").read_text()
     train(dataset, killed, 40, *fork_args, "--resume")
     assert (killed / "logs" / "progress_until_20.csv").read_text() == first_log
+    # The killed attempt's evaluation at 40 is kept aside; the curve holds the new one once.
+    with (killed / "zero_shot_after_20.csv").open() as f:
+        assert [r["updates"] for r in csv.DictReader(f)] == ["40", "40"]
+    with (killed / "zero_shot.csv").open() as f:
+        assert [r["updates"] for r in csv.DictReader(f)] == ["40", "40"]
     commands = (killed / "command.txt").read_text().splitlines()
     assert [line.startswith("# initialised from") for line in commands] == [True, False, True, False]
     assert load_bfm(killed / "checkpoint").config.discount == 0.998
+
+
+def test_a_fresh_restart_keeps_the_killed_attempt(dataset, tmp_path):
+    """A run killed before its first checkpoint, started again without --resume (there is
+    nothing to resume), keeps the first attempt's command, CSV log and evaluations."""
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt), mock.patch.object(FBModel, "save", side_effect=KeyboardInterrupt):
+        train(dataset, out, 20)
+    first_log = (out / "logs" / "progress.csv").read_text()
+    train(dataset, out, 20)
+    assert (out / "logs" / "progress_until_0.csv").read_text() == first_log
+    commands = (out / "command.txt").read_text().splitlines()
+    assert commands[1] == "# restarted from scratch (no checkpoint was left):" and commands[0] == commands[2]
+    with (out / "zero_shot_after_0.csv").open() as f:
+        assert [r["updates"] for r in csv.DictReader(f)] == ["20", "20"]
+    with (out / "zero_shot.csv").open() as f:
+        assert [r["updates"] for r in csv.DictReader(f)] == ["20", "20"]

@@ -148,6 +148,26 @@ def _unused_name(path: Path) -> Path:
     return candidate
 
 
+def _set_aside_rows_after(eval_file: Path, updates: int) -> None:
+    """Move the zero-shot rows logged after ``updates`` (by a run killed before its next
+    checkpoint, which this run repeats) from ``eval_file`` to ``zero_shot_after_<updates>.csv``,
+    so the curve holds each update count once and no evaluation is lost."""
+    if not eval_file.is_file():
+        return
+    with eval_file.open(newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    later = [row for row in body if int(row[0]) > updates]
+    if not later:
+        return
+    with _unused_name(eval_file.with_name(f"zero_shot_after_{updates}.csv")).open("w", newline="") as f:
+        csv.writer(f).writerows([header, *later])
+    kept = eval_file.with_name(eval_file.name + ".tmp")
+    with kept.open("w", newline="") as f:
+        csv.writer(f).writerows([header, *(row for row in body if int(row[0]) <= updates)])
+    kept.replace(eval_file)  # atomic: a kill leaves the old file or the new one, never a truncated one
+
+
 #: Config fields that shape the networks: ``--init-from`` cannot change them.
 ARCHITECTURE_FIELDS = (
     "z_dim", "hidden_dim", "embedding_dim", "backward_hidden_dim", "backward_layers", "feature_hidden_dim", "feature_layers", "codebook_size", "basis_dim",
@@ -184,6 +204,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     recover_interrupted_save(checkpoint_dir)
     if checkpoint_dir.exists() and not args.resume:
         raise SystemExit(f"{checkpoint_dir} exists: pass --resume to continue that run, or choose another --out")
+    if args.init_from and Path(args.init_from).resolve() == checkpoint_dir.resolve():
+        raise SystemExit(f"--init-from {args.init_from} is OUT's own checkpoint: --resume alone continues it; give a fork another --out")
     # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
     init_from = Path(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
     if init_from is not None and not (init_from / TRAINER_FILE).is_file():
@@ -258,14 +280,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         earlier += f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n"
     elif trainer.num_updates:
         earlier = (earlier or "# (no command.txt was found)\n") + f"# resumed at {trainer.num_updates} updates:\n"
+    elif earlier:
+        earlier += "# restarted from scratch (no checkpoint was left):\n"
     command = earlier + command
     previous_log = out / "logs" / "progress.csv"
     if previous_log.exists():
         previous_log.rename(_unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
+    eval_file = out / "zero_shot.csv"
+    _set_aside_rows_after(eval_file, trainer.num_updates)
     (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
-    eval_file = out / "zero_shot.csv"
 
     def evaluate() -> None:
         exported = trainer.export_model()
