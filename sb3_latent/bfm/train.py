@@ -10,7 +10,9 @@ The output folder gets ``checkpoint/`` (the exported model, loadable with
 logs of every loss under ``logs/``, and ``zero_shot.csv``, the zero-shot return on the
 evaluation tasks along training. Run the same command with ``--resume`` to continue a killed
 run from its last checkpoint (or a finished one to a larger ``--steps``): the earlier CSV log is
-kept as ``logs/progress_until_<updates>.csv`` and ``command.txt`` lists every command of the run.
+kept as ``logs/progress_until_<updates>.csv``, zero-shot rows logged after that checkpoint (which
+the resumed run evaluates again) move to ``zero_shot_after_<updates>.csv``, and ``command.txt``
+lists every command of the run.
 
 ``--init-from RUN/checkpoint`` starts a new run (in another ``--out``) from a checkpoint's
 weights and trainer state with changed training hyperparameters (``--set discount=0.998``,
