@@ -407,6 +407,8 @@ def write_report(csv_path: Path, command: str) -> Path:
     plot and a table beside their base algorithm on the same runs. Text written by hand after
     :data:`HAND_WRITTEN_MARKER` (which ends every report) in an existing report is kept; an
     existing report without the marker is renamed ``adaptation.earlier.md``, never overwritten."""
+    from sb3_latent.bfm.train import unused_name
+
     all_rows = read_rows(csv_path)
     full, variants = split_variants(all_rows)
     rows = [r for r in all_rows if r["algo"] in full]
@@ -468,11 +470,7 @@ def write_report(csv_path: Path, command: str) -> Path:
             hand_written = earlier[earlier.index(HAND_WRITTEN_MARKER) :]
         else:
             # A report edited by hand without the marker: keep it beside the new one, never overwrite it.
-            earlier_copy = report.with_name("adaptation.earlier.md")
-            n = 1
-            while earlier_copy.exists():
-                n += 1
-                earlier_copy = report.with_name(f"adaptation.earlier_{n}.md")
+            earlier_copy = unused_name(report.with_name("adaptation.earlier.md"))
             report.rename(earlier_copy)
             print(f"kept the earlier report as {earlier_copy}")
     # The marker ends every report, so the next rewrite keeps whatever is written below it.

@@ -141,7 +141,7 @@ def load_dataset(folders: list[str], max_episodes: int | None, domain: str | Non
     }
 
 
-def _unused_name(path: Path) -> Path:
+def unused_name(path: Path) -> Path:
     """``path``, or ``<stem>_2<suffix>``, ``_3``, ... if taken: a log moved aside never replaces another."""
     candidate, n = path, 1
     while candidate.exists():
@@ -162,7 +162,7 @@ def _set_aside_rows_after(eval_file: Path, updates: int) -> None:
     later = [row for row in body if int(row[0]) > updates]
     if not later:
         return
-    with _unused_name(eval_file.with_name(f"zero_shot_after_{updates}.csv")).open("w", newline="") as f:
+    with unused_name(eval_file.with_name(f"zero_shot_after_{updates}.csv")).open("w", newline="") as f:
         csv.writer(f).writerows([header, *later])
     kept = eval_file.with_name(eval_file.name + ".tmp")
     with kept.open("w", newline="") as f:
@@ -258,8 +258,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         except CheckpointError as error:
             raise SystemExit(f"--init-from: {error}") from error
         config = dataclasses.replace(exported.config, **overrides)
-        changed = {name: (getattr(exported.config, name), getattr(config, name)) for name in ARCHITECTURE_FIELDS if hasattr(config, name)}
-        changed = {name: pair for name, pair in changed.items() if pair[0] != pair[1]}
+        changed = {
+            name: (getattr(exported.config, name), getattr(config, name))
+            for name in ARCHITECTURE_FIELDS
+            if hasattr(config, name) and getattr(exported.config, name) != getattr(config, name)
+        }
         if changed:
             raise SystemExit(f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, asked)")
         if (exported.config.weight_ema > 0) != (config.weight_ema > 0):
@@ -287,7 +290,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     command = earlier + command
     previous_log = out / "logs" / "progress.csv"
     if previous_log.exists():
-        previous_log.rename(_unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
+        previous_log.rename(unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
     eval_file = out / "zero_shot.csv"
     _set_aside_rows_after(eval_file, trainer.num_updates)
     (out / "command.txt").write_text(command)
