@@ -323,6 +323,19 @@ def bfm_fingerprint(bfm: BaseBFM) -> str:
     return digest.hexdigest()
 
 
+def checked_fingerprint(bfm: BaseBFM, expected: str | None, source: str) -> str:
+    """:func:`bfm_fingerprint` of ``bfm``, refusing it if a saved adaptation run recorded another
+    one (``expected``; ``None`` accepts any): a latent or a critic means nothing on another
+    model. ``source`` names the BFM in the error."""
+    fingerprint = bfm_fingerprint(bfm)
+    if expected is not None and fingerprint != expected:
+        raise ValueError(
+            f"the BFM (source {source}) is not the one this model was adapted on: "
+            f"weights fingerprint {fingerprint[:12]}... != saved {expected[:12]}..."
+        )
+    return fingerprint
+
+
 def _is_checkpoint_file(path: Path) -> bool:
     """The files a checkpoint consists of; any other file in its folder belongs to the user."""
     return path.name == CONFIG_FILE or path.suffix == ".safetensors"

@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
-from sb3_latent.bfm.base import BaseBFM, bfm_fingerprint
+from sb3_latent.bfm.base import BaseBFM, checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
 from sb3_latent.latent_env import BFMLatentEnv
@@ -278,13 +278,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         latent_env = env.get_attr("unwrapped", indices=0)[0]
         if not isinstance(latent_env, BFMLatentEnv):
             raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
-        fingerprint = bfm_fingerprint(latent_env.bfm)
-        if self.bfm_fingerprint is not None and fingerprint != self.bfm_fingerprint:
-            raise ValueError(
-                f"the env's BFM (source {latent_env.bfm_path or type(latent_env.bfm).__name__}) is not the one this model was "
-                f"adapted on: weights fingerprint {fingerprint[:12]}... != saved {self.bfm_fingerprint[:12]}..."
-            )
-        self.bfm_fingerprint = fingerprint
+        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, latent_env.bfm_path or type(latent_env.bfm).__name__)
         return latent_env
 
     def _setup_task(self, latent_env: BFMLatentEnv | None = None) -> None:

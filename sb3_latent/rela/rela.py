@@ -37,7 +37,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, bfm_fingerprint, load_bfm
+from sb3_latent.bfm.base import BaseBFM, CheckpointError, checked_fingerprint, load_bfm
 from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
@@ -166,13 +166,7 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         if not isinstance(bfm, BaseBFM):
             raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
         bfm.eval().requires_grad_(False)
-        fingerprint = bfm_fingerprint(bfm)
-        if self.bfm_fingerprint is not None and fingerprint != self.bfm_fingerprint:
-            raise ValueError(
-                f"the BFM given (source {self.bfm_source!r}) is not the one this model was adapted on: "
-                f"weights fingerprint {fingerprint[:12]}... != saved {self.bfm_fingerprint[:12]}..."
-            )
-        self.bfm, self.bfm_fingerprint = bfm, fingerprint
+        self.bfm, self.bfm_fingerprint = bfm, checked_fingerprint(bfm, self.bfm_fingerprint, repr(self.bfm_source))
         return bfm
 
     def _setup_model(self) -> None:
