@@ -87,7 +87,11 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     entries = yaml.safe_load(path.read_text())
     if env_id not in entries and "default" not in entries:
         raise ValueError(f"{path}: no entry for {env_id!r} and no 'default'")
-    return dict(entries.get(env_id, entries.get("default")))
+    params = dict(entries.get(env_id, entries.get("default")))
+    if isinstance(params.get("policy_kwargs"), str):
+        # rl-zoo3 runs such a string as Python; this grid reads the YAML's data only.
+        raise ValueError(f"{path}: policy_kwargs is the string {params['policy_kwargs']!r}; write it as a YAML mapping")
+    return params
 
 
 def build_model(spec: RunSpec):
@@ -211,7 +215,7 @@ def finished_runs(csv_path: Path, specs: list[RunSpec]) -> set[RunSpec]:
         return set()
     with csv_path.open() as f:
         done = {(r["bfm"], r["task"], r["algo"], int(r["seed"]), int(r["episodes"])) for r in csv.DictReader(f)}
-    return {s for s in specs if (s.bfm, s.task, s.name, s.seed, s.episodes - s.episodes % s.eval_every) in done}
+    return {s for s in specs if (s.bfm, s.task, s.name, s.seed, s.episodes) in done}
 
 
 def latent_key(spec: RunSpec) -> str:
@@ -422,12 +426,16 @@ def write_report(csv_path: Path, command: str) -> Path:
     lines = [
         "# Adaptation results",
         "",
-        f"Command: `{command}`  ",
+        f"Command (the last one to write this report; `{csv_path.name}` holds the runs of every command given this folder): `{command}`  ",
         f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; one torch thread per run. "
         f"{len(tasks)} tasks x {len(seeds)} seeds; CSV: `{csv_path.name}`.",
         "",
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
-        "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column.",
+        "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
+        "A point is labelled with its budget in episodes of 1000 env steps; an algorithm that learns in blocks (one LoLA update "
+        "is its trajectories x lookahead steps) may pass an intermediate budget by up to one block, so such a point can have "
+        "had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
+        "of the command that ran it, which the CSV does not record.",
         "",
         "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",
         "",
@@ -491,9 +499,9 @@ def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     return [
         RunSpec(
             bfm=bfm, task=task, algo=algo, seed=seed,
-            episodes=args.episodes or preset["episodes"],
-            eval_every=args.eval_every or preset["eval_every"],
-            eval_episodes=args.eval_episodes or preset["eval_episodes"],
+            episodes=preset["episodes"] if args.episodes is None else args.episodes,
+            eval_every=preset["eval_every"] if args.eval_every is None else args.eval_every,
+            eval_episodes=preset["eval_episodes"] if args.eval_episodes is None else args.eval_episodes,
             overrides=overrides,
             matmul_precision=args.matmul_precision,
         )
@@ -545,6 +553,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ray", action="store_true", help="one Ray task per run")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start Ray locally)")
     args = parser.parse_args(argv)
+    for flag in ("episodes", "eval_every", "eval_episodes", "seeds"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            parser.error(f"--{flag.replace('_', '-')} {value}: expected >= 1")
+    episodes = PRESETS[args.preset]["episodes"] if args.episodes is None else args.episodes
+    eval_every = PRESETS[args.preset]["eval_every"] if args.eval_every is None else args.eval_every
+    if episodes % eval_every:
+        parser.error(f"--episodes {episodes} is not a multiple of --eval-every {eval_every}: the last evaluation would come before the budget ends")
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
     run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address)

@@ -1,9 +1,47 @@
 """``python -m sb3_latent.enjoy --algo lola --env ... -f logs/``: rl-zoo3's replay CLI with our
-algorithms and envs (see :mod:`sb3_latent.zoo`)."""
+algorithms and envs (see :mod:`sb3_latent.zoo`).
 
-from rl_zoo3.enjoy import enjoy
+rl-zoo3's ``enjoy`` loads the model without an env and then steps its own test env. For our
+algorithms the test env holds the frozen BFM (a latent env's model, or the ``bfm`` of a task
+env's run), so the model is loaded *with* that env: ``load`` then checks the BFM against the
+fingerprint saved with the model and refuses another one, as it does everywhere else.
+"""
 
-from sb3_latent.zoo import run_zoo_script
+from __future__ import annotations
+
+from typing import Any
+
+import rl_zoo3.enjoy as zoo_enjoy
+
+from sb3_latent.zoo import algorithms, run_zoo_script
+
+
+def enjoy() -> None:
+    """rl-zoo3's ``enjoy``, with its test env given to our algorithms' ``load``."""
+    create_test_env, test_env = zoo_enjoy.create_test_env, {}
+
+    def create_and_keep(*args: Any, **kwargs: Any):
+        test_env["env"] = create_test_env(*args, **kwargs)
+        return test_env["env"]
+
+    zoo_enjoy.create_test_env = create_and_keep
+    for name, cls in algorithms().items():
+        zoo_enjoy.ALGOS[name] = _loading_with_env(cls, test_env)
+    try:
+        zoo_enjoy.enjoy()
+    finally:
+        zoo_enjoy.create_test_env = create_test_env
+        zoo_enjoy.ALGOS.update(algorithms())
+
+
+def _loading_with_env(cls: type, test_env: dict[str, Any]) -> type:
+    """A subclass of ``cls`` whose ``load`` gets the test env unless given one."""
+
+    def load(path: Any, env: Any = None, **kwargs: Any):
+        return cls.load(path, env=env if env is not None else test_env.get("env"), **kwargs)
+
+    return type(cls.__name__, (cls,), {"load": staticmethod(load)})
+
 
 if __name__ == "__main__":
     run_zoo_script(enjoy, default_config=False)

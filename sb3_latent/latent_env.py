@@ -92,8 +92,7 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
             raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
         self.bfm = bfm
         source = self.bfm_path or type(bfm).__name__
-        if bfm.domain is not None and bfm.domain != domain:
-            raise ValueError(f"{source}: the BFM was trained on domain {bfm.domain!r}, but the task env {self.task_id} is {domain!r}")
+        bfm.check_domain(self.task_id, domain, source=source)
         bfm.check_spaces(self.task_env.observation_space, self.task_env.action_space, source=source)
 
         w_r = task_reward_weights(bfm, self.task_id).cpu().numpy().astype(np.float32)

@@ -30,18 +30,13 @@ def sample_lola_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     }
 
 
-def sample_rela_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """ReLA's sweep (paper: UTD 1/4/8, actor update every 1/4 steps, warm start 0/5000)."""
-    return {
-        "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 4, 8]),
-        "policy_delay": trial.suggest_categorical("policy_delay", [1, 4]),
-        "warm_start_steps": trial.suggest_categorical("warm_start_steps", [0, 5000]),
-    }
-
-
-def sample_td3_baseline_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """The action-space TD3 baselines (TD3(I), WSRL): the same UTD and actor-update sweep as
-    ReLA's (their warm start is what tells them apart, so it is not swept)."""
+def sample_off_policy_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """The sweep of ReLA and the action-space TD3 baselines (paper: UTD 1/4/8, actor update every
+    1/4 steps). The paper also swept ReLA's warm start (0/5000 steps); it is not swept here: at
+    the YAML files' budget of 5 episodes (``n_timesteps: 5000``) a 5000-step warm start leaves no
+    update, so such a trial would only score the zero-shot policy. For a longer ``-n`` add
+    ``-params warm_start_steps:5000`` to a second study. The warm-start baselines keep their own
+    warm start: it is what tells them apart."""
     return {
         "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 4, 8]),
         "policy_delay": trial.suggest_categorical("policy_delay", [1, 4]),
@@ -78,11 +73,11 @@ LATENT_ACTION_ALGOS = frozenset({"lola", "td3_z"})
 
 SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
     "lola": sample_lola_params,
-    "rela": sample_rela_params,
-    "rela_a": sample_rela_params,
-    "td3_warm_start_residual": sample_rela_params,
-    "td3_init": sample_td3_baseline_params,
-    "td3_warm_start": sample_td3_baseline_params,
+    "rela": sample_off_policy_params,
+    "rela_a": sample_off_policy_params,
+    "td3_warm_start_residual": sample_off_policy_params,
+    "td3_init": sample_off_policy_params,
+    "td3_warm_start": sample_off_policy_params,
 }
 
 
@@ -102,16 +97,33 @@ def register_zoo() -> None:
     zoo_opt.HYPERPARAMS_CONVERTER["td3_z"] = zoo_opt.HYPERPARAMS_CONVERTER["td3"]
 
 
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value of ``--flag VALUE`` or ``--flag=VALUE`` in ``argv`` (the last one given), or None."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def _check_env_kind(argv: list[str]) -> None:
+    """A latent-action algorithm (LoLA, TD3-z) given a task env id: rl-zoo3 would fall back on
+    the YAML's ``default`` entry and, for TD3-z, train plain TD3 on the env actions."""
+    algo, env = _flag_value(argv, "--algo"), _flag_value(argv, "--env")
+    if algo in LATENT_ACTION_ALGOS and env is not None and not env.endswith("-latent-v0"):
+        raise SystemExit(
+            f"--algo {algo} searches the latent space: it runs on a latent env 'sb3_latent/<domain>-<task>-latent-v0', "
+            f"got --env {env}"
+        )
+
+
 def _with_default_config(argv: list[str]) -> list[str]:
     """Add ``--conf-file zoo_hyperparams/<algo>.yml`` unless the command names one."""
     if any(arg in ("-conf", "--conf-file") or arg.startswith("--conf-file=") for arg in argv):
         return argv
-    algo = None
-    for i, arg in enumerate(argv):
-        if arg == "--algo" and i + 1 < len(argv):
-            algo = argv[i + 1]
-        elif arg.startswith("--algo="):
-            algo = arg.split("=", 1)[1]
+    algo = _flag_value(argv, "--algo")
     if algo not in algorithms():
         return argv
     config = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
@@ -127,6 +139,7 @@ def run_zoo_script(script: Callable[[], None], default_config: bool = True) -> N
     """Run an rl-zoo3 entry point (``train``, with our default ``--conf-file``, or ``enjoy``)
     with our additions."""
     register_zoo()
+    _check_env_kind(sys.argv[1:])
     if default_config:
         sys.argv = [sys.argv[0], *_with_default_config(sys.argv[1:])]
     script()

@@ -108,6 +108,39 @@ def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
         adaptation.build_model(not_a_dict)
 
 
+@pytest.mark.parametrize("algo", ["lola", "rela", "rela_a", "td3_init", "td3_warm_start", "td3_warm_start_residual", "td3_z"])
+def test_every_zoo_algorithm_builds_from_its_yaml(algo, bfm_path):
+    """The grid reads the same YAML files as the zoo CLI, TD3-z's 2x1024 networks included."""
+    from sb3_latent.zoo import algorithms
+
+    adaptation = load_benchmark()
+    model, _ = adaptation.build_model(adaptation.RunSpec(str(bfm_path), "sb3_latent/pointmass_maze-loop-v0", algo, 0, 1, 1, 1))
+    assert type(model) is algorithms()[algo]
+    if algo == "td3_z":
+        assert model.policy.net_args["net_arch"] == [1024, 1024]
+
+
+def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch):
+    adaptation = load_benchmark()
+    (tmp_path / "td3_z.yml").write_text('default:\n  policy_kwargs: "dict(net_arch=[64])"\n')
+    monkeypatch.setattr("sb3_latent.zoo.ZOO_HYPERPARAMS_DIR", tmp_path)
+    with pytest.raises(ValueError, match="td3_z.yml: policy_kwargs is the string"):
+        adaptation.zoo_hyperparams("td3_z", "sb3_latent/pointmass_maze-loop-latent-v0")
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--episodes", "5", "--eval-every", "2"], "--episodes 5 is not a multiple of --eval-every 2"),
+    (["--episodes", "0"], "--episodes 0: expected >= 1"),
+    (["--eval-every", "0"], "--eval-every 0: expected >= 1"),
+])
+def test_budgets_that_the_grid_cannot_honour_are_refused(flags, message, tmp_path, capsys):
+    adaptation = load_benchmark()
+    with pytest.raises(SystemExit):
+        adaptation.main([*flags, "--out", str(tmp_path / "grid")])
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "grid").exists()
+
+
 def test_variants_on_part_of_the_grid_are_reported_apart():
     adaptation = load_benchmark()
     rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]

@@ -38,6 +38,13 @@ def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bf
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], action)
 
 
+def test_td3_baselines_name_an_argument_of_the_wrong_type(bfm):
+    with pytest.raises(TypeError, match="TD3WarmStart: gradient_steps must be an int, got 1.5"):
+        TD3WarmStart("BFMPolicy", ENV_ID, bfm=bfm, gradient_steps=1.5)
+    with pytest.raises(TypeError, match="TD3Init: warm_start_steps must be an int, got '100'"):
+        TD3Init("BFMPolicy", ENV_ID, bfm=bfm, warm_start_steps="100")
+
+
 def test_td3_init_critic_defaults_to_2x1024(bfm):
     model = TD3Init("BFMPolicy", ENV_ID, bfm=bfm)
     assert [m.out_features for m in model.critic.qf0 if isinstance(m, torch.nn.Linear)] == [1024, 1024, 1]

@@ -260,6 +260,8 @@ def test_clear_errors(env, monkeypatch):
         LoLA("BFMPolicy", env, buffer_size=0)
     with pytest.raises(TypeError, match="lookahead_horizon must be an int, got 3.5"):
         LoLA("BFMPolicy", env, lookahead_horizon=3.5)
+    with pytest.raises(TypeError, match="LoLA: bootstrap must be a bool .* got 'false'"):
+        LoLA("BFMPolicy", env, bootstrap="false")  # truthy: it would bootstrap
     with pytest.raises(ValueError, match="needs a latent env"):
         LoLA("BFMPolicy", None)
     monkeypatch.delattr(DMCVectorEnv, "get_state")

@@ -346,6 +346,15 @@ def test_clear_errors(bfm):
     wrong.set_inference_buffer(InferenceBuffer(*(np.zeros((4, d), np.float32) for d in (5, 2, 5)), np.zeros((4, 4))))
     with pytest.raises(ValueError, match="obs_dim is 5"):
         ReLA("BFMPolicy", ENV_ID, bfm=wrong)
+    # Values as a YAML file or -params can give them: a float where an int goes, a truthy string for False.
+    for bad, message in (({"gradient_steps": 1.5}, "ReLA: gradient_steps must be an int, got 1.5"),
+                         ({"warm_start_steps": "100"}, "ReLA: warm_start_steps must be an int, got '100'"),
+                         ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool")):
+        with pytest.raises(TypeError, match=message):
+            ReLA("BFMPolicy", ENV_ID, bfm=bfm, **bad)
+    # Named before the reward inference, whose error for another domain's buffer would only name a shape.
+    with pytest.raises(ValueError, match="pointmass_maze_fb: the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
+        ReLA("BFMPolicy", "sb3_latent/walker-walk-v0", bfm="pointmass_maze_fb")
 
 
 def test_gamma_defaults_to_the_bfm_discount(bfm):

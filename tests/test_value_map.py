@@ -29,6 +29,8 @@ def test_value_is_highest_in_the_target_room_and_undefined_in_walls(value_map):
         assert np.array_equal(np.isnan(value), ~in_free_space(xy))
         room_means = [np.nanmean(np.where(room_of(xy) == r, value, np.nan)) for r in range(4)]
         assert int(np.argmax(room_means)) == room, (task, room_means)
+        # psi^T w_r is on the reward's scale: a discounted return of rewards in [0, 1] (F^T z_r would be ~100x larger).
+        assert 0 < room_means[room] <= 1 / (1 - bfm.config.discount), (task, room_means)
 
 
 def test_cli_writes_the_png_and_the_room_table(value_map, tmp_path):

@@ -66,25 +66,46 @@ def test_every_algorithm_has_an_optuna_sampler():
             assert not unknown, f"{algo}'s sampler gives {unknown}, which {cls.__name__} does not take"
 
 
+def test_no_trial_and_no_yaml_default_leaves_the_budget_without_updates():
+    """A warm start as long as the YAML's budget means no gradient step: such a trial would
+    score the zero-shot policy whatever else it drew."""
+    import rl_zoo3.hyperparams_opt as zoo_opt
+
+    from sb3_latent.zoo import register_zoo
+
+    register_zoo()
+    for algo in algorithms():
+        trial = _FirstChoiceTrial()
+        zoo_opt.HYPERPARAMS_SAMPLER[algo](trial, 2, 1, {"using_her_replay_buffer": False})
+        entries = yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{algo}.yml").read_text())
+        budget = entries["default"]["n_timesteps"]
+        for key in ("warm_start_steps", "learning_starts"):
+            if key in trial.choices:
+                assert max(trial.choices[key]) < budget, f"{algo}'s sampler: {key} {trial.choices[key]}"
+            assert entries["default"].get(key, 0) < budget, f"{algo}.yml: {key} {entries['default'][key]}"
+
+
 class _FirstChoiceTrial:
     """Stands in for an optuna trial: the first choice of each categorical, the low end of each
     range; ``params`` records them, as a stored trial does."""
 
     def __init__(self) -> None:
         self.params: dict = {}
+        #: The values each parameter could take (both ends of a range).
+        self.choices: dict = {}
 
-    def _suggest(self, name, value):
-        self.params[name] = value
+    def _suggest(self, name, value, choices):
+        self.params[name], self.choices[name] = value, list(choices)
         return value
 
     def suggest_categorical(self, name, choices):
-        return self._suggest(name, choices[0])
+        return self._suggest(name, choices[0], choices)
 
     def suggest_float(self, name, low, high, log=False):
-        return self._suggest(name, low)
+        return self._suggest(name, low, (low, high))
 
     def suggest_int(self, name, low, high, log=False):
-        return self._suggest(name, low)
+        return self._suggest(name, low, (low, high))
 
     def set_user_attr(self, key, value):
         pass
@@ -103,6 +124,20 @@ def test_train_and_enjoy_lola_through_the_zoo(bfm_path, tmp_path):
     result = zoo("sb3_latent.enjoy", "--algo", "lola", "--env", LATENT, "-f", "logs", "-n", "50", "--no-render",
                  "--env-kwargs", bfm, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
+    # Replayed on another BFM, the latent means nothing: enjoy's load gets the test env and refuses it.
+    other = tmp_path / "other_bfm"
+    small_fb(seed=1).save(other)
+    result = zoo("sb3_latent.enjoy", "--algo", "lola", "--env", LATENT, "-f", "logs", "-n", "50", "--no-render",
+                 "--env-kwargs", f"bfm:'{other}'", cwd=tmp_path)
+    assert result.returncode != 0 and "is not the one this model was adapted on" in result.stderr, result.stderr[-3000:]
+
+
+@pytest.mark.parametrize("algo", sorted(LATENT_ACTION_ALGOS))
+def test_latent_action_algorithms_refuse_a_task_env(algo, tmp_path):
+    """Without the check rl-zoo3 falls back on the YAML's ``default`` entry: TD3-z would train
+    plain TD3 on the env actions."""
+    result = zoo("sb3_latent.train", "--algo", algo, "--env", TASK, "-n", "10", "-f", "logs", cwd=tmp_path)
+    assert result.returncode != 0 and f"--algo {algo} searches the latent space" in result.stderr, result.stderr[-3000:]
 
 
 def test_train_rela_through_the_zoo(bfm_path, tmp_path):

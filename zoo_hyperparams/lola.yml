@@ -2,9 +2,10 @@
 # `default` is the cpu budget: 20 episodes of interaction (20k env steps, rollouts included).
 # Paper values: k = 5 latents per start state, 10 trajectories per update, lookahead
 # n in {50, 100, 250}, reset probability p in {0, 0.2, 0.5}, learning rate in {0.05, 0.1};
-# the paper's sweep picked per BFM. These values (and the policy's default sigma 0.5) won the
-# same sweep, plus lr 0.15 and sigma {0.1, 0.25, 0.5}, over the 7 pointmass tasks on the
-# shipped FB: benchmarks/lola_sweep.sh, benchmarks/results/lola_sweep/sweep.md.
+# the paper's sweep picked per BFM. These values (and the policy's default sigma 0.5) won a
+# smaller sweep over the 7 pointmass tasks on the shipped FB: lr {0.05, 0.15} x lookahead
+# {100, 250} x reset probability {0, 0.5} x sigma {0.1, 0.25, 0.5} (benchmarks/lola_sweep.sh,
+# benchmarks/results/lola_sweep/sweep.md). The optuna sampler covers the paper's grid plus lr 0.15.
 
 default: &default
   policy: BFMPolicy

@@ -1,7 +1,7 @@
 # ReLA (paper Section 3.1, Algorithm 1): TD3 on z with the frozen psi^T w_r critic plus a
 # 2x64 residual critic. Paper: lr 1e-4, UTD in {1, 4, 8}, actor update every {1, 4} steps,
-# warm start {0, 5000} steps. `default` is the cpu budget (5 episodes: ReLA trains at tens of
-# steps/s on 2 CPU cores).
+# warm start {0, 5000} steps (not swept by -optimize at this budget: see sb3_latent.zoo).
+# `default` is the cpu budget (5 episodes: ReLA trains at tens of steps/s on 2 CPU cores).
 # Keys are task env ids: these algorithms act on the task env (the BFM: `bfm`, default the
 # domain's shipped model).
 

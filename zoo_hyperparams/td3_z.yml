@@ -1,4 +1,5 @@
 # TD3-z: plain SB3 TD3 on the latent env (the action is z), 2x1024 actor and critic.
+# policy_kwargs is a YAML mapping, not a Python string, so that benchmarks/adaptation.py reads it too.
 
 default: &default
   policy: MlpPolicy
@@ -8,7 +9,8 @@ default: &default
   learning_starts: 1000
   noise_type: normal
   noise_std: 0.1
-  policy_kwargs: "dict(net_arch=[1024, 1024])"
+  policy_kwargs:
+    net_arch: [1024, 1024]
 
 sb3_latent/pointmass_maze-reach_top_left-latent-v0: *default
 sb3_latent/pointmass_maze-reach_top_right-latent-v0: *default

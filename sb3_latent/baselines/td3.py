@@ -23,6 +23,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
+from sb3_latent.arguments import check_argument_types
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.rela.policies import SCRATCH_CRITIC_ARCH, ZeroShotTD3Policy
 from sb3_latent.rela.rela import BFMArg, BFMAdaptationMixin, ReLA, split_env
@@ -68,6 +69,9 @@ class TD3Init(BFMAdaptationMixin, TD3):
         if "learning_starts" in kwargs:
             raise TypeError("learning_starts is replaced by warm_start_steps (collected by the zero-shot policy, not uniformly)")
         warm_start_steps = self.default_warm_start_steps if warm_start_steps is None else warm_start_steps
+        # The TD3 arguments a YAML file or -params most often sets (SB3 checks none of their types).
+        ints = {name: kwargs[name] for name in ("buffer_size", "batch_size", "gradient_steps", "policy_delay") if name in kwargs}
+        check_argument_types(type(self).__name__, ints=ints)
         env, _, latent = split_env(env)
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
         if gamma is None and isinstance(self.bfm, BaseBFM):

@@ -258,6 +258,15 @@ class BaseBFM(nn.Module, abc.ABC):
                 raise ValueError(f"inference buffer field {name!r} has shape {array.shape}, expected [N, {dim}]")
         self.inference_buffer = buffer
 
+    def check_domain(self, task_id: str, domain: str, source: str = "this model") -> None:
+        """Raise a clear error if the model was trained on another domain than the task env
+        ``task_id`` (of ``domain``); a model of unknown domain passes.
+
+        :param source: what to name as the model in the message (e.g. its checkpoint path).
+        """
+        if self.domain is not None and self.domain != domain:
+            raise ValueError(f"{source}: the BFM was trained on domain {self.domain!r}, but the task env {task_id} is {domain!r}")
+
     def check_spaces(self, observation_space: Any, action_space: Any, source: str = "this model") -> None:
         """Raise a clear error if an env's observation or action space does not fit the model.
 

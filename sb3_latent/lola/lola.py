@@ -18,6 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
+from sb3_latent.arguments import check_argument_types
 from sb3_latent.bfm.base import BaseBFM, checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
@@ -228,10 +229,12 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             seed=seed,
             supported_action_spaces=(spaces.Box,),
         )
-        for name, value in (("n_trajectories", n_trajectories), ("n_latents_per_state", n_latents_per_state),
-                            ("lookahead_horizon", lookahead_horizon), ("buffer_size", buffer_size)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
-                raise TypeError(f"{name} must be an int, got {value!r}")
+        check_argument_types(
+            "LoLA",
+            ints={"n_trajectories": n_trajectories, "n_latents_per_state": n_latents_per_state,
+                  "lookahead_horizon": lookahead_horizon, "buffer_size": buffer_size},
+            bools={"bootstrap": bootstrap},
+        )
         if buffer_size < 1:
             raise ValueError(f"buffer_size must be at least 1 (visited states kept for nu), got {buffer_size}")
         if n_latents_per_state < 2:

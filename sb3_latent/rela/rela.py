@@ -37,6 +37,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
+from sb3_latent.arguments import check_argument_types
 from sb3_latent.bfm.base import BaseBFM, CheckpointError, checked_fingerprint, load_bfm
 from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
@@ -116,6 +117,7 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         resolve the BFM now and compute z_r, w_r from the task reward."""
         if z_init not in Z_INITS:
             raise ValueError(f"z_init={z_init!r}: expected one of {Z_INITS}")
+        check_argument_types(type(self).__name__, ints={"warm_start_steps": warm_start_steps})
         if warm_start_steps < 0:
             raise ValueError(f"warm_start_steps={warm_start_steps}: expected >= 0")
         if latent is not None and bfm is not None and bfm is not latent.bfm:
@@ -128,8 +130,11 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         if env is None:
             return
         task_id = _task_id(env)
-        self._resolve_bfm(domain=parse_env_id(task_id)[0])
+        domain = parse_env_id(task_id)[0]
+        self._resolve_bfm(domain=domain)
         assert isinstance(self.bfm, BaseBFM)
+        # Before the reward inference below, whose error for a foreign model's buffer names only a shape.
+        self.bfm.check_domain(task_id, domain, source=self.bfm_source or type(self.bfm).__name__)
         if latent is not None:
             w_r = th.as_tensor(np.asarray(latent.w_r), dtype=th.float32)
             z_r = th.as_tensor(np.asarray(latent.z_r), dtype=th.float32)
@@ -361,6 +366,12 @@ class ReLA(BFMAdaptationMixin, TD3):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        check_argument_types(
+            type(self).__name__,
+            ints={"buffer_size": buffer_size, "critic_warmup_steps": critic_warmup_steps, "batch_size": batch_size,
+                  "gradient_steps": gradient_steps, "policy_delay": policy_delay},
+            bools={"residual_critic": residual_critic, "optimize_memory_usage": optimize_memory_usage},
+        )
         env, _, latent = split_env(env)
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
         if gamma is None and isinstance(self.bfm, BaseBFM):

@@ -1,0 +1,28 @@
+"""Type checks of the algorithms' constructor arguments.
+
+Values often come from YAML files and ``-params`` on the rl-zoo3 command line, where a typo
+gives a float (``gradient_steps:1.5``) or a string (``residual_critic:"'false'"``, which is
+truthy). Without a check such a value either fails much later with an error that does not
+name it, or is silently taken for something else.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def check_argument_types(owner: str, ints: dict[str, Any] | None = None, bools: dict[str, Any] | None = None) -> None:
+    """Raise a ``TypeError`` naming the first argument of the wrong type.
+
+    :param owner: what takes the arguments (named in the message), e.g. ``"ReLA"``.
+    :param ints: arguments that must be ints (not bools, not floats such as ``1.0``).
+    :param bools: arguments that must be bools (not strings such as ``"false"``, nor 0 / 1).
+    """
+    for name, value in (ints or {}).items():
+        if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{owner}: {name} must be an int, got {value!r}")
+    for name, value in (bools or {}).items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{owner}: {name} must be a bool (true or false in YAML), got {value!r}")
