@@ -433,8 +433,8 @@ def write_report(csv_path: Path, command: str) -> Path:
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
         "A point is labelled with its budget in episodes of 1000 env steps; an algorithm that learns in blocks (one LoLA update "
-        "is its trajectories x lookahead steps) may pass an intermediate budget by up to one block, so such a point can have "
-        "had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
+        "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a multiple of "
+        "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
         "of the command that ran it, which the CSV does not record.",
         "",
         "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",

@@ -1,10 +1,12 @@
 """``python -m sb3_latent.enjoy --algo lola --env ... -f logs/``: rl-zoo3's replay CLI with our
 algorithms and envs (see :mod:`sb3_latent.zoo`).
 
-rl-zoo3's ``enjoy`` loads the model without an env and then steps its own test env. For our
-algorithms the test env holds the frozen BFM (a latent env's model, or the ``bfm`` of a task
-env's run), so the model is loaded *with* that env: ``load`` then checks the BFM against the
-fingerprint saved with the model and refuses another one, as it does everywhere else.
+rl-zoo3's ``enjoy`` loads the model without an env and then steps its own test env. A latent
+test env (LoLA, TD3-z) holds its own frozen BFM, which may not be the one the model was adapted
+on; so our algorithms are loaded *with* the test env, and LoLA's ``load`` then checks that BFM
+against the fingerprint saved with the model and refuses another one. (ReLA and the TD3
+baselines act on the task env and reload their BFM from the checkpoint recorded in the zip,
+with the same check, env or not.)
 """
 
 from __future__ import annotations

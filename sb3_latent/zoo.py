@@ -109,13 +109,23 @@ def _flag_value(argv: list[str], flag: str) -> str | None:
 
 
 def _check_env_kind(argv: list[str]) -> None:
-    """A latent-action algorithm (LoLA, TD3-z) given a task env id: rl-zoo3 would fall back on
-    the YAML's ``default`` entry and, for TD3-z, train plain TD3 on the env actions."""
+    """Refuse an env id of the wrong kind for the algorithm. A latent-action algorithm (LoLA,
+    TD3-z) given a task id: rl-zoo3 would fall back on the YAML's ``default`` entry and, for
+    TD3-z, train plain TD3 on the env actions. An env-action algorithm given a latent id: the
+    zoo wraps it in a VecEnv, which those algorithms refuse with a less direct message."""
     algo, env = _flag_value(argv, "--algo"), _flag_value(argv, "--env")
-    if algo in LATENT_ACTION_ALGOS and env is not None and not env.endswith("-latent-v0"):
+    if algo not in algorithms() or env is None:
+        return
+    latent_id = env.endswith("-latent-v0")
+    if algo in LATENT_ACTION_ALGOS and not latent_id:
         raise SystemExit(
             f"--algo {algo} searches the latent space: it runs on a latent env 'sb3_latent/<domain>-<task>-latent-v0', "
             f"got --env {env}"
+        )
+    if algo not in LATENT_ACTION_ALGOS and latent_id:
+        raise SystemExit(
+            f"--algo {algo} acts with env actions: it runs on the task env 'sb3_latent/<domain>-<task>-v0' "
+            f"(its BFM: -params bfm:\"'<checkpoint or shipped name>'\", default the domain's shipped model), got --env {env}"
         )
 
 

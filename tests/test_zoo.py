@@ -66,23 +66,36 @@ def test_every_algorithm_has_an_optuna_sampler():
             assert not unknown, f"{algo}'s sampler gives {unknown}, which {cls.__name__} does not take"
 
 
-def test_no_trial_and_no_yaml_default_leaves_the_budget_without_updates():
-    """A warm start as long as the YAML's budget means no gradient step: such a trial would
-    score the zero-shot policy whatever else it drew."""
+def _warm_start_default(cls: type) -> int:
+    """What ``cls`` collects before its first update when a YAML entry leaves it out."""
+    if hasattr(cls, "default_warm_start_steps"):
+        return cls.default_warm_start_steps
+    for klass in cls.__mro__:
+        if "__init__" in vars(klass):
+            parameter = inspect.signature(vars(klass)["__init__"]).parameters.get("warm_start_steps")
+            if parameter is not None and parameter.default is not inspect.Parameter.empty:
+                return parameter.default
+    return 0
+
+
+def test_no_trial_and_no_yaml_entry_leaves_the_budget_without_updates():
+    """A warm start as long as the budget means no gradient step: such a run (or optuna trial)
+    would score the zero-shot policy whatever else it was given."""
     import rl_zoo3.hyperparams_opt as zoo_opt
 
     from sb3_latent.zoo import register_zoo
 
     register_zoo()
-    for algo in algorithms():
+    for algo, cls in algorithms().items():
         trial = _FirstChoiceTrial()
         zoo_opt.HYPERPARAMS_SAMPLER[algo](trial, 2, 1, {"using_her_replay_buffer": False})
         entries = yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{algo}.yml").read_text())
-        budget = entries["default"]["n_timesteps"]
-        for key in ("warm_start_steps", "learning_starts"):
-            if key in trial.choices:
-                assert max(trial.choices[key]) < budget, f"{algo}'s sampler: {key} {trial.choices[key]}"
-            assert entries["default"].get(key, 0) < budget, f"{algo}.yml: {key} {entries['default'][key]}"
+        for env_id, entry in entries.items():
+            warm_start = entry.get("warm_start_steps", entry.get("learning_starts", _warm_start_default(cls)))
+            assert warm_start < entry["n_timesteps"], f"{algo}.yml, {env_id}: warm start {warm_start} >= budget {entry['n_timesteps']}"
+            for key in ("warm_start_steps", "learning_starts"):
+                if key in trial.choices:
+                    assert max(trial.choices[key]) < entry["n_timesteps"], f"{algo}'s sampler: {key} {trial.choices[key]}"
 
 
 class _FirstChoiceTrial:
@@ -132,12 +145,15 @@ def test_train_and_enjoy_lola_through_the_zoo(bfm_path, tmp_path):
     assert result.returncode != 0 and "is not the one this model was adapted on" in result.stderr, result.stderr[-3000:]
 
 
-@pytest.mark.parametrize("algo", sorted(LATENT_ACTION_ALGOS))
-def test_latent_action_algorithms_refuse_a_task_env(algo, tmp_path):
+@pytest.mark.parametrize("algo, env, message", [
+    *((algo, TASK, "searches the latent space") for algo in sorted(LATENT_ACTION_ALGOS)),
+    ("rela", LATENT, "acts with env actions"),
+])
+def test_the_zoo_refuses_an_env_id_of_the_wrong_kind(algo, env, message, tmp_path):
     """Without the check rl-zoo3 falls back on the YAML's ``default`` entry: TD3-z would train
     plain TD3 on the env actions."""
-    result = zoo("sb3_latent.train", "--algo", algo, "--env", TASK, "-n", "10", "-f", "logs", cwd=tmp_path)
-    assert result.returncode != 0 and f"--algo {algo} searches the latent space" in result.stderr, result.stderr[-3000:]
+    result = zoo("sb3_latent.train", "--algo", algo, "--env", env, "-n", "10", "-f", "logs", cwd=tmp_path)
+    assert result.returncode != 0 and f"--algo {algo} {message}" in result.stderr, result.stderr[-3000:]
 
 
 def test_train_rela_through_the_zoo(bfm_path, tmp_path):
