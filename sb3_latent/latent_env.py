@@ -146,7 +146,10 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
-        z = self.bfm.project_z(np.asarray(action, dtype=np.float32).reshape(self.bfm.z_dim))
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action has shape {action.shape}, expected {self.action_space.shape}: a latent of the BFM's z_dim {self.bfm.z_dim}")
+        z = self.bfm.project_z(action)
         env_action = self.bfm.act(self._obs[None], z, deterministic=True)[0].cpu().numpy()
         if self.action_noise > 0:
             noise = self.np_random.normal(0.0, self.action_noise, size=env_action.shape)

@@ -216,13 +216,31 @@ def test_a_failed_save_keeps_the_old_checkpoint(checkpoint, monkeypatch):
     assert [p.name for p in checkpoint.parent.iterdir()] == ["ckpt"]  # no temp folder left behind
 
 
-def test_saving_over_a_folder_keeps_the_users_files_but_no_stale_checkpoint_file(checkpoint):
+def test_saving_over_a_folder_keeps_the_users_files_and_refuses_to_drop_a_trainer_state(checkpoint):
     (checkpoint / "README.md").write_text("how this model was made")
-    (checkpoint / TRAINER_FILE).write_bytes(b"state of an older run")
     make_model(seed=1).save(checkpoint)
     assert (checkpoint / "README.md").read_text() == "how this model was made"
-    assert not (checkpoint / TRAINER_FILE).exists()  # a checkpoint file of the old model is not carried over
-    load_bfm(checkpoint)
+    assert load_bfm(checkpoint).config == make_model(seed=1).config
+    # A training run's checkpoint: saving a bare model there would delete what resuming needs.
+    (checkpoint / TRAINER_FILE).write_bytes(b"state of a training run")
+    with pytest.raises(CheckpointError, match=f"holds {TRAINER_FILE}"):
+        make_model(seed=2).save(checkpoint)
+    assert (checkpoint / TRAINER_FILE).read_bytes() == b"state of a training run"
+
+
+def test_a_lost_inference_buffer_is_named(checkpoint):
+    assert load_bfm(checkpoint).inference_buffer is not None
+    (checkpoint / "inference_buffer.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="inference_buffer.safetensors: file missing"):
+        load_bfm(checkpoint)
+
+
+def test_zero_shot_inference_names_a_model_of_another_domain(checkpoint):
+    from sb3_latent.bfm import infer_task_z
+
+    model = load_bfm(checkpoint)
+    with pytest.raises(ValueError, match="trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
+        infer_task_z(model, "sb3_latent/walker-walk-v0")
 
 
 def test_a_failed_swap_puts_the_old_folder_back(checkpoint, monkeypatch):

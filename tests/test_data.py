@@ -152,10 +152,10 @@ def test_duplicate_index(tmp_path: Path) -> None:
 def test_corrupt_file(tmp_path: Path) -> None:
     path = write_episode(tmp_path, make_episode(), idx=0, timestamp="t")
     path.write_bytes(path.read_bytes()[:100])
-    with pytest.raises(DatasetError, match=r"t_0_5\.npz: cannot be read as an npz archive"):
+    with pytest.raises(DatasetError, match=r"t_0_5\.npz: not a readable npz archive \(no zip structure: truncated"):
         load_transitions(tmp_path)
-    (tmp_path / "t_1_5.npz").write_bytes(b"not a zip file")
-    with pytest.raises(DatasetError, match="cannot be read"):
+    (tmp_path / "t_1_5.npz").write_bytes(b"not a zip file")  # np.load alone would call it pickled data
+    with pytest.raises(DatasetError, match=r"t_1_5\.npz: not a readable npz archive"):
         read_episode(tmp_path / "t_1_5.npz")
 
 

@@ -7,7 +7,7 @@ from stable_baselines3 import TD3
 
 import sb3_latent  # noqa: F401
 from sb3_latent import BFMLatentEnv
-from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, InferenceBuffer, infer_task_z, task_reward_weights
+from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, InferenceBuffer, evaluate_latents, infer_task_z, task_reward_weights
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.latent_env import latent_env_id
 
@@ -150,6 +150,15 @@ def test_clear_errors(bfm_path, tmp_path):
         BFMLatentEnv("sb3_latent/walker-stand-v0", bfm_path)
     with pytest.raises(RuntimeError, match="reset"):
         BFMLatentEnv(TASK, bfm_path).step(np.zeros(8, np.float32))
+    env = BFMLatentEnv(TASK, bfm_path)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action has shape \(7,\), expected \(8,\): a latent of the BFM's z_dim 8"):
+        env.step(np.zeros(7, np.float32))
+    bfm = env.bfm
+    with pytest.raises(ValueError, match=r"z has shape \(10,\), expected \[8\] or \[2, 8\]"):
+        evaluate_latents(bfm, TASK, np.zeros(10), n_episodes=2)
+    with pytest.raises(ValueError, match="is a latent env: pi_z runs on its task env, sb3_latent/pointmass_maze-"):
+        evaluate_latents(bfm, LATENT, np.zeros(8), n_episodes=2)
 
 
 def test_td3_on_the_latent_env(bfm_path):

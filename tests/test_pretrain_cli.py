@@ -7,7 +7,7 @@ from unittest import mock
 
 import pytest
 
-from sb3_latent.bfm import FBModel, load_bfm
+from sb3_latent.bfm import CheckpointError, FBModel, FBTrainer, load_bfm
 from sb3_latent.bfm.pretrained import export_model
 from sb3_latent.bfm.train import main
 from sb3_latent.data.collect import CollectConfig, collect
@@ -79,19 +79,67 @@ def test_resuming_never_loses_what_was_saved(dataset, tmp_path):
     checkpoint aside is recovered; a checkpoint is never exported onto itself."""
     out = tmp_path / "run"
     train(dataset, out, 20)
-    first_log = (out / "logs" / "progress.csv").read_text()
-    train(dataset, out, 20, "--resume")  # nothing to do: it only moves the log aside and writes a new one
-    train(dataset, out, 20, "--resume")
+    first_log, commands = (out / "logs" / "progress.csv").read_text(), (out / "command.txt").read_text()
+    # Refused resumes touch nothing: no more updates asked for, another preset, another dataset.
+    for extra, message in (((), "already has 20: ask for more"), (("--preset", "paper"), "--preset paper differs")):
+        with pytest.raises(SystemExit, match=message):
+            train(dataset, out, 40 if extra else 20, "--resume", *extra)
+    other_data = dataset.parent.parent / "other" / "buffer"
+    other_data.mkdir(parents=True, exist_ok=True)
+    for episode in dataset.iterdir():
+        (other_data / episode.name).write_bytes(episode.read_bytes())
+    with pytest.raises(SystemExit, match="--resume keeps the run's data"):
+        train(other_data, out, 40, "--resume")
+    assert (out / "logs" / "progress.csv").read_text() == first_log and (out / "command.txt").read_text() == commands
+    real_update, calls = FBTrainer.update, []
+
+    def dying_update(self, batch):
+        calls.append(1)
+        if len(calls) > 5:
+            raise KeyboardInterrupt
+        return real_update(self, batch)
+
+    with mock.patch.object(FBTrainer, "update", dying_update), pytest.raises(KeyboardInterrupt):
+        train(dataset, out, 40, "--resume")  # killed before its first checkpoint
+    train(dataset, out, 40, "--resume")
     assert (out / "logs" / "progress_until_20.csv").read_text() == first_log
     assert (out / "logs" / "progress_until_20_2.csv").is_file()
     with pytest.raises(SystemExit, match="hidden_dim"):
         train(dataset, out, 40, "--resume", "--set", "hidden_dim=64")
     (out / "checkpoint").rename(out / ".checkpoint.old")  # as a save killed between its two renames leaves it
-    train(dataset, out, 40, "--resume")
+    train(dataset, out, 60, "--resume")
     assert load_bfm(out / "checkpoint").config.hidden_dim == 32 and not (out / ".checkpoint.old").exists()
     with pytest.raises(ValueError, match="onto itself"):
         export_model(out / "checkpoint", out / "checkpoint")
+    # Exporting into another run's checkpoint would delete the trainer state that run needs to resume.
+    other = tmp_path / "other_run"
+    train(dataset, other, 20)
+    with pytest.raises(CheckpointError, match="holds trainer.safetensors"):
+        export_model(out / "checkpoint", other / "checkpoint")
+    assert (other / "checkpoint" / "trainer.safetensors").is_file()
+    train(dataset, other, 40, "--resume")
+    with pytest.raises(CheckpointError, match=r"a training run's folder, not a checkpoint: pass .*other_run/checkpoint"):
+        load_bfm(other)
     assert (out / "checkpoint" / "trainer.safetensors").is_file()
+
+
+def test_a_damaged_trainer_state_is_named_before_anything_is_touched(dataset, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    out = tmp_path / "run"
+    train(dataset, out, 20)
+    trainer_file = out / "checkpoint" / "trainer.safetensors"
+    commands, intact = (out / "command.txt").read_text(), trainer_file.read_bytes()
+    trainer_file.write_bytes(intact[: len(intact) // 2])
+    with pytest.raises(SystemExit, match="trainer.safetensors: unreadable or truncated"):
+        train(dataset, out, 40, "--resume")
+    trainer_file.write_bytes(intact)
+    tensors = load_file(str(trainer_file))
+    del tensors["actor_optimizer.0.exp_avg"]
+    save_file(tensors, str(trainer_file))
+    with pytest.raises(SystemExit, match=r"trainer.safetensors: .*optimiser 'actor_optimizer'.*lacking \{0: \['exp_avg'\]\}"):
+        train(dataset, out, 40, "--resume")
+    assert (out / "command.txt").read_text() == commands and (out / "logs" / "progress.csv").is_file()
 
 
 def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):

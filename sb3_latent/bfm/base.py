@@ -289,6 +289,8 @@ class BaseBFM(nn.Module, abc.ABC):
             "action_dim": self.action_dim,
             "z_dim": self.z_dim,
             "config": dataclasses.asdict(self.config),
+            # Whether BUFFER_FILE was written: a checkpoint that had one and lost it is refused on load.
+            "inference_buffer": self.inference_buffer is not None,
         }
 
     def save(self, path: str | os.PathLike, extra_files: dict[str, dict[str, torch.Tensor]] | None = None) -> None:
@@ -301,6 +303,15 @@ class BaseBFM(nn.Module, abc.ABC):
         path = Path(path).resolve()  # "." has no name to build the temporary folder's from
         if path.exists() and not path.is_dir():
             raise CheckpointError(f"{path}: a file is there; a checkpoint is a folder")
+        # Replacing a checkpoint replaces its own files; files this save would not write (a
+        # training run's trainer state, which resuming needs) would be lost with it.
+        written = {WEIGHTS_FILE, BUFFER_FILE, *(extra_files or {})}
+        lost = sorted(f.name for f in path.glob("*.safetensors") if f.name not in written) if path.is_dir() else []
+        if lost:
+            raise CheckpointError(
+                f"{path} holds {', '.join(lost)} (a training run's state, needed to resume it), which saving a model there "
+                "would delete: save to another folder"
+            )
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
@@ -390,6 +401,8 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_dir():
         raise CheckpointError(f"{path}: no checkpoint folder there")
+    if not (path / WEIGHTS_FILE).exists() and (path / "checkpoint" / CONFIG_FILE).is_file():
+        raise CheckpointError(f"{path}: a training run's folder, not a checkpoint: pass {path / 'checkpoint'}")
     config_path = path / CONFIG_FILE
     if not config_path.is_file():
         raise CheckpointError(f"{config_path}: file missing")
@@ -435,7 +448,7 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     if model_config.z_dim != config["z_dim"]:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'z_dim' is {config['z_dim']} but config.z_dim is {model_config.z_dim}")
     model = cls(config["obs_dim"], config["action_dim"], model_config, domain=config.get("domain"), preset=config.get("preset"))
-    weights = _read_safetensors(path / WEIGHTS_FILE, torch_tensors=True)
+    weights = read_safetensors(path / WEIGHTS_FILE, torch_tensors=True)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(weights))
     unexpected = sorted(set(weights) - set(expected))
@@ -448,8 +461,10 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
                 f"(from {CONFIG_FILE}: obs_dim={config['obs_dim']}, action_dim={config['action_dim']}, z_dim={config['z_dim']})"
             )
     model.load_state_dict(weights)
+    if config.get("inference_buffer") and not (path / BUFFER_FILE).exists():
+        raise CheckpointError(f"{path / BUFFER_FILE}: file missing ({CONFIG_FILE} says the model was saved with its inference buffer)")
     if (path / BUFFER_FILE).exists():
-        arrays = _read_safetensors(path / BUFFER_FILE, torch_tensors=False)
+        arrays = read_safetensors(path / BUFFER_FILE, torch_tensors=False)
         missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
         if missing:
             raise CheckpointError(f"{path / BUFFER_FILE}: arrays missing {missing}")
@@ -463,7 +478,9 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     return model
 
 
-def _read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
+def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
+    """The tensors of a safetensors file (torch tensors, or numpy arrays); a missing, truncated
+    or unreadable file is a :class:`CheckpointError` naming it."""
     if not file.is_file():
         raise CheckpointError(f"{file}: file missing")
     try:

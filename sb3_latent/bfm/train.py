@@ -12,7 +12,8 @@ evaluation tasks along training. Run the same command with ``--resume`` to conti
 run from its last checkpoint (or a finished one to a larger ``--steps``): the earlier CSV log is
 kept as ``logs/progress_until_<updates>.csv``, zero-shot rows logged after that checkpoint (which
 the resumed run evaluates again) move to ``zero_shot_after_<updates>.csv``, and ``command.txt``
-lists every command of the run.
+lists every command of the run. A resume must keep the run's ``--set`` values, ``--preset`` and
+``--dataset`` (recorded in ``run.json``), and ask for more updates than the checkpoint has.
 
 ``--init-from RUN/checkpoint`` starts a new run (in another ``--out``) from a checkpoint's
 weights and trainer state with changed training hyperparameters (``--set discount=0.998``,
@@ -39,7 +40,7 @@ import torch
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
 
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, load_bfm, recover_interrupted_save
+from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, load_bfm, read_safetensors, recover_interrupted_save
 from sb3_latent.bfm.buffer import OfflineReplay
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
@@ -176,19 +177,21 @@ ARCHITECTURE_FIELDS = (
 )
 
 
+#: What a run folder records of its data, so that ``--resume`` goes on with the same.
+RUN_FILE = "run.json"
+
+
 def _restore(
     model_cls: type[BaseBFM], trainer_cls: type[BaseTrainer], checkpoint: Path, exported: BaseBFM, config: Any, args: argparse.Namespace, replay: OfflineReplay
 ) -> tuple[BaseBFM, BaseTrainer]:
     """A model built with ``config`` and its trainer, in the state saved in ``checkpoint``."""
-    from safetensors.torch import load_file
-
     if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
         raise SystemExit(f"{checkpoint}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
     model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(args.device)
     trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
     try:
-        trainer.load_state_tensors(load_file(str(checkpoint / TRAINER_FILE)), source=str(checkpoint / TRAINER_FILE))
-    except ValueError as error:
+        trainer.load_state_tensors(read_safetensors(checkpoint / TRAINER_FILE, torch_tensors=True), source=str(checkpoint / TRAINER_FILE))
+    except (CheckpointError, ValueError) as error:
         raise SystemExit(str(error)) from error
     return model, trainer
 
@@ -251,7 +254,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if changed:
             was = {k: getattr(exported.config, k) for k in changed}
             raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
+        datasets = [str(Path(folder).resolve()) for folder in args.dataset]
+        recorded = json.loads((out / RUN_FILE).read_text())["dataset"] if (out / RUN_FILE).is_file() else datasets
+        if recorded != datasets:
+            raise SystemExit(f"--resume keeps the run's data: --dataset {datasets} differs from {recorded} ({out / RUN_FILE})")
+        if exported.preset is not None and exported.preset != args.preset:
+            raise SystemExit(f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {checkpoint_dir}'s {exported.preset!r}")
         model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
+        if args.steps <= trainer.num_updates:
+            raise SystemExit(f"--steps {args.steps} is the total update count, and {checkpoint_dir} already has {trainer.num_updates}: ask for more")
     elif init_from is not None:
         try:
             exported = load_bfm(init_from, expected_kind=model_cls.kind)
@@ -295,6 +306,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     _set_aside_rows_after(eval_file, trainer.num_updates)
     (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
+    (out / RUN_FILE).write_text(json.dumps({"dataset": [str(Path(folder).resolve()) for folder in args.dataset]}, indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
 
     def evaluate() -> None:

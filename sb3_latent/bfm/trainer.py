@@ -151,6 +151,13 @@ class BaseTrainer(abc.ABC):
                 for key, value in saved.items():
                     index, field = key.split(".", 1)
                     state.setdefault(int(index), {})[field] = value
+                # Every parameter's state has the same fields (Adam: step, exp_avg, exp_avg_sq); a
+                # missing one would only fail inside the first optimiser step.
+                fields = set().union(*state.values())
+                lacking = {index: sorted(fields - set(entry)) for index, entry in state.items() if set(entry) != fields}
+                n_params = sum(len(group["params"]) for group in optimizer.param_groups)
+                if lacking or (state and len(state) != n_params):
+                    raise ValueError(f"optimiser {name!r}: state of {len(state)} of its {n_params} parameters, lacking {lacking}")
                 optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
             self.generator.set_state(tensors["generator_state"])
             self.num_updates = int(tensors["num_updates"])

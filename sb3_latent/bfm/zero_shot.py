@@ -22,12 +22,13 @@ def _env_id(env: str | gym.Env) -> str:
 def task_reward_weights(bfm: BaseBFM, env: str | gym.Env) -> torch.Tensor:
     """w_r for a task: its reward, relabelled over the model's inference buffer, regressed on
     the features (no env interaction). ``env`` is a task env or its id."""
-    from sb3_latent.envs import relabel
+    from sb3_latent.envs import parse_env_id, relabel
 
     buffer = bfm.inference_buffer
     if buffer is None:
         raise ValueError("this BFM has no inference buffer: attach one with set_inference_buffer() before inferring z")
     env_id = _env_id(env)
+    bfm.check_domain(env_id, parse_env_id(env_id)[0], source=type(bfm).__name__)
     rewards = relabel(env_id, buffer.next_physics, buffer.action)
     with torch.no_grad():
         return bfm.reward_weights(buffer.next_observation, rewards.astype(np.float32))
@@ -66,6 +67,11 @@ def evaluate_latents(
     :param z: one latent ``[d]`` used for every episode, or one per episode ``[n_episodes, d]``.
     :return: the episode returns, shape ``[n_episodes]``.
     """
+    z = torch.as_tensor(z, dtype=torch.float32)
+    if z.shape not in ((bfm.z_dim,), (n_episodes, bfm.z_dim)):
+        raise ValueError(f"z has shape {tuple(z.shape)}, expected [{bfm.z_dim}] or [{n_episodes}, {bfm.z_dim}] (z_dim {bfm.z_dim}, n_episodes {n_episodes})")
+    if env_id.endswith("-latent-v0"):
+        raise ValueError(f"{env_id} is a latent env: pi_z runs on its task env, {env_id.replace('-latent-v0', '-v0')}")
     envs = gym.make_vec(env_id, num_envs=n_episodes, **(env_kwargs or {}))
     try:
         bfm.check_spaces(envs.single_observation_space, envs.single_action_space, source=type(bfm).__name__)

@@ -226,6 +226,9 @@ def read_episode(path: str | os.PathLike) -> Episode:
     path = Path(path)
     _, length = parse_episode_name(path)
     arrays = {}
+    if path.is_file() and not zipfile.is_zipfile(path):
+        # np.load would take any other file for a pickle and say so, which misleads.
+        raise DatasetError(f"{path}: not a readable npz archive (no zip structure: truncated, or another kind of file)")
     try:
         with np.load(path, allow_pickle=False) as npz:
             missing = [key for key in EPISODE_KEYS if key not in npz.files]
