@@ -244,6 +244,13 @@ class PickleFreeSaveMixin:
                 "and save it again"
             )
         rebuilt = {k: decode(v) for k, v in data.items() if isinstance(v, dict) and TAG in v and k not in custom_objects}
+        policy_class, policies = rebuilt.get("policy_class"), tuple(getattr(cls, "policy_aliases", {}).values())
+        if isinstance(policy_class, type) and policies and not issubclass(policy_class, policies):
+            # SB3 would fail later on a missing key, or on an unrelated check.
+            raise ValueError(
+                f"{path}: saved with the policy {_class_path(policy_class)}, which {cls.__name__} does not use "
+                f"({', '.join(_class_path(p) for p in policies)}): load it with the algorithm that saved it"
+            )
         return super().load(path, env=env, device=device, custom_objects={**rebuilt, **custom_objects}, **kwargs)  # type: ignore[misc]
 
 

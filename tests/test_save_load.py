@@ -62,6 +62,19 @@ def test_save_load_on_the_shipped_model(name, tmp_path):
     assert loaded.num_timesteps >= steps + 32 and loaded._n_updates > updates
 
 
+def test_a_zip_of_another_algorithm_is_named(tmp_path):
+    """SB3 alone fails on a missing key (LoLA.load of a ReLA zip) or with an unrelated message."""
+    from sb3_latent import LoLA
+
+    lola, rela = ALGOS["lola"][0](), ALGOS["rela"][0]()
+    lola.save(tmp_path / "lola.zip")
+    rela.save(tmp_path / "rela.zip")
+    with pytest.raises(ValueError, match="rela.zip: saved with the policy sb3_latent.rela.policies:ResidualLatentPolicy, which LoLA does not use"):
+        LoLA.load(tmp_path / "rela.zip")
+    with pytest.raises(ValueError, match="lola.zip: saved with the policy sb3_latent.lola.policies:LatentGaussianPolicy, which ReLA does not use"):
+        ReLA.load(tmp_path / "lola.zip")
+
+
 @pytest.mark.parametrize("cls", [ReLA, TD3Init])
 def test_sb3_per_tensor_adam_on_request(cls):
     model = cls("BFMPolicy", TASK, policy_kwargs={"optimizer_kwargs": {}}, **SMALL)
