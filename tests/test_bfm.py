@@ -235,6 +235,16 @@ def test_a_lost_inference_buffer_is_named(checkpoint):
         load_bfm(checkpoint)
 
 
+def test_damage_inside_the_weights_fails_their_checksum(checkpoint):
+    """Bytes changed inside the weight data leave the file readable: only the SHA-256 recorded
+    at save time shows it."""
+    data = bytearray((checkpoint / "model.safetensors").read_bytes())
+    data[-8:] = bytes(8)
+    (checkpoint / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="model.safetensors: its bytes differ from the SHA-256 recorded in config.json"):
+        load_bfm(checkpoint)
+
+
 def test_zero_shot_inference_names_a_model_of_another_domain(checkpoint):
     from sb3_latent.bfm import infer_task_z
 

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 from pathlib import Path
 from unittest import mock
 
@@ -137,6 +138,12 @@ def test_a_damaged_trainer_state_is_named_before_anything_is_touched(dataset, tm
     tensors = load_file(str(trainer_file))
     del tensors["actor_optimizer.0.exp_avg"]
     save_file(tensors, str(trainer_file))
+    with pytest.raises(SystemExit, match="trainer.safetensors: its bytes differ from the SHA-256 recorded in config.json"):
+        train(dataset, out, 40, "--resume")
+    config_file = out / "checkpoint" / "config.json"
+    config = json.loads(config_file.read_text())
+    del config["sha256"]  # as in a checkpoint written before checksums were recorded
+    config_file.write_text(json.dumps(config))
     with pytest.raises(SystemExit, match=r"trainer.safetensors: .*optimiser 'actor_optimizer'.*lacking \{0: \['exp_avg'\]\}"):
         train(dataset, out, 40, "--resume")
     assert (out / "command.txt").read_text() == commands and (out / "logs" / "progress.csv").is_file()

@@ -3,14 +3,16 @@
 A checkpoint is a folder:
 
 - ``config.json``: model kind, preset, obs/action dims, z_dim, domain, package and format
-  versions, and the model's config dataclass;
+  versions, the model's config dataclass, and the SHA-256 of each ``.safetensors`` file of the
+  folder (``sha256``; checkpoints written before it was added have none);
 - ``model.safetensors``: the network weights;
 - ``inference_buffer.safetensors``: states from the pretraining data (observations, the
   actions taken, next observations and next physics states), relabelled with a task reward
   to infer its zero-shot latent.
 
 Nothing is ever unpickled. Every problem found while loading raises :class:`CheckpointError`
-naming the file and the field.
+naming the file and the field; a file whose bytes changed since it was saved (damage inside
+the weights that leaves the file readable) fails its SHA-256.
 """
 
 from __future__ import annotations
@@ -289,8 +291,6 @@ class BaseBFM(nn.Module, abc.ABC):
             "action_dim": self.action_dim,
             "z_dim": self.z_dim,
             "config": dataclasses.asdict(self.config),
-            # Whether BUFFER_FILE was written: a checkpoint that had one and lost it is refused on load.
-            "inference_buffer": self.inference_buffer is not None,
         }
 
     def save(self, path: str | os.PathLike, extra_files: dict[str, dict[str, torch.Tensor]] | None = None) -> None:
@@ -315,7 +315,6 @@ class BaseBFM(nn.Module, abc.ABC):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
-            (tmp / CONFIG_FILE).write_text(json.dumps(self.config_dict(), indent=2))
             state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
             save_torch_file(state, str(tmp / WEIGHTS_FILE))
             if self.inference_buffer is not None:
@@ -323,6 +322,8 @@ class BaseBFM(nn.Module, abc.ABC):
                 save_numpy_file(buffer, str(tmp / BUFFER_FILE))
             for name, tensors in (extra_files or {}).items():
                 save_torch_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / name))
+            checksums = {file.name: file_sha256(file) for file in sorted(tmp.glob("*.safetensors"))}
+            (tmp / CONFIG_FILE).write_text(json.dumps({**self.config_dict(), "sha256": checksums}, indent=2))
             _replace_dir(tmp, path)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -331,6 +332,16 @@ class BaseBFM(nn.Module, abc.ABC):
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> BaseBFM:
         """Load a checkpoint folder; called on a subclass, the checkpoint must be of that kind."""
         return load_bfm(path, device=device, expected_kind=None if cls is BaseBFM else cls.kind)
+
+
+def _recorded_checksums(folder: Path) -> dict[str, str]:
+    """The ``sha256`` map of a checkpoint folder's ``config.json`` (empty if it has none or
+    cannot be read: :func:`read_checkpoint_config` reports that)."""
+    try:
+        checksums = json.loads((folder / CONFIG_FILE).read_text()).get("sha256", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return checksums if isinstance(checksums, dict) else {}
 
 
 def bfm_fingerprint(bfm: BaseBFM) -> str:
@@ -461,9 +472,7 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
                 f"(from {CONFIG_FILE}: obs_dim={config['obs_dim']}, action_dim={config['action_dim']}, z_dim={config['z_dim']})"
             )
     model.load_state_dict(weights)
-    if config.get("inference_buffer") and not (path / BUFFER_FILE).exists():
-        raise CheckpointError(f"{path / BUFFER_FILE}: file missing ({CONFIG_FILE} says the model was saved with its inference buffer)")
-    if (path / BUFFER_FILE).exists():
+    if BUFFER_FILE in config.get("sha256", {}) or (path / BUFFER_FILE).exists():
         arrays = read_safetensors(path / BUFFER_FILE, torch_tensors=False)
         missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
         if missing:
@@ -478,12 +487,27 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     return model
 
 
+def file_sha256(file: Path) -> str:
+    """The SHA-256 of a file's bytes, as hex."""
+    digest = hashlib.sha256()
+    with file.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
-    """The tensors of a safetensors file (torch tensors, or numpy arrays); a missing, truncated
-    or unreadable file is a :class:`CheckpointError` naming it."""
+    """The tensors of a checkpoint's safetensors file (torch tensors, or numpy arrays). A
+    missing, truncated or unreadable file, or one whose SHA-256 differs from the one its
+    folder's ``config.json`` recorded, is a :class:`CheckpointError` naming it."""
     if not file.is_file():
-        raise CheckpointError(f"{file}: file missing")
+        listed = " (config.json lists it)" if file.name in _recorded_checksums(file.parent) else ""
+        raise CheckpointError(f"{file}: file missing{listed}")
     try:
-        return load_torch_file(str(file)) if torch_tensors else load_numpy_file(str(file))
+        tensors = load_torch_file(str(file)) if torch_tensors else load_numpy_file(str(file))
     except (SafetensorError, OSError, ValueError) as error:
         raise CheckpointError(f"{file}: unreadable or truncated safetensors file ({error})") from error
+    expected = _recorded_checksums(file.parent).get(file.name)
+    if expected is not None and file_sha256(file) != expected:
+        raise CheckpointError(f"{file}: its bytes differ from the SHA-256 recorded in {CONFIG_FILE} (damaged or changed since it was saved)")
+    return tensors
