@@ -246,6 +246,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         observation=data["observation"], action=data["action"], next_observation=data["next_observation"], next_physics=data["next_physics"]
     ).subsample(args.inference_buffer_size, seed=args.seed)
 
+    datasets = [str(Path(folder).resolve()) for folder in args.dataset]
     if args.resume and init_from is None:
         exported = load_bfm(checkpoint_dir, expected_kind=model_cls.kind)
         # "The same command with --resume" is the way to resume: its --set must agree with the
@@ -254,7 +255,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if changed:
             was = {k: getattr(exported.config, k) for k in changed}
             raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
-        datasets = [str(Path(folder).resolve()) for folder in args.dataset]
         recorded = json.loads((out / RUN_FILE).read_text())["dataset"] if (out / RUN_FILE).is_file() else datasets
         if recorded != datasets:
             raise SystemExit(f"--resume keeps the run's data: --dataset {datasets} differs from {recorded} ({out / RUN_FILE})")
@@ -306,7 +306,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     _set_aside_rows_after(eval_file, trainer.num_updates)
     (out / "command.txt").write_text(command)
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
-    (out / RUN_FILE).write_text(json.dumps({"dataset": [str(Path(folder).resolve()) for folder in args.dataset]}, indent=2))
+    (out / RUN_FILE).write_text(json.dumps({"dataset": datasets}, indent=2))
     logger = configure(str(out / "logs"), ["csv", "tensorboard"])
 
     def evaluate() -> None:
