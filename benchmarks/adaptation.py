@@ -487,21 +487,19 @@ def write_report(csv_path: Path, command: str) -> Path:
 
 
 def build_specs(args: argparse.Namespace) -> list[RunSpec]:
+    """The grid's runs; ``args`` as :func:`main` completes them (budgets and seeds filled in from the preset)."""
     from sb3_latent.bfm.pretrained import pretrained_path
     from sb3_latent.envs import TASKS, env_id
 
-    preset = PRESETS[args.preset]
     # A shipped model is keyed by its name (the CSV then resumes on any clone), a folder by its path.
     bfm = args.bfm if Path(args.bfm).is_dir() else pretrained_path(args.bfm).name
     domain = args.domain
     tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else TASKS[domain])]
-    seeds = range(args.seed_offset, args.seed_offset + (args.seeds if args.seeds is not None else preset["seeds"]))
+    seeds = range(args.seed_offset, args.seed_offset + args.seeds)
     return [
         RunSpec(
             bfm=bfm, task=task, algo=algo, seed=seed,
-            episodes=preset["episodes"] if args.episodes is None else args.episodes,
-            eval_every=preset["eval_every"] if args.eval_every is None else args.eval_every,
-            eval_episodes=preset["eval_episodes"] if args.eval_episodes is None else args.eval_episodes,
+            episodes=args.episodes, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
             overrides=overrides,
             matmul_precision=args.matmul_precision,
         )
@@ -555,12 +553,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     for flag in ("episodes", "eval_every", "eval_episodes", "seeds"):
         value = getattr(args, flag)
-        if value is not None and value < 1:
+        if value is None:
+            setattr(args, flag, PRESETS[args.preset][flag])
+        elif value < 1:
             parser.error(f"--{flag.replace('_', '-')} {value}: expected >= 1")
-    episodes = PRESETS[args.preset]["episodes"] if args.episodes is None else args.episodes
-    eval_every = PRESETS[args.preset]["eval_every"] if args.eval_every is None else args.eval_every
-    if episodes % eval_every:
-        parser.error(f"--episodes {episodes} is not a multiple of --eval-every {eval_every}: the last evaluation would come before the budget ends")
+    if args.episodes % args.eval_every:
+        parser.error(f"--episodes {args.episodes} is not a multiple of --eval-every {args.eval_every}: the last evaluation would come before the budget ends")
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
     run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address)

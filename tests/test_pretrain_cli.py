@@ -178,7 +178,7 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     data = load_dataset([str(dataset)], None, "pointmass_maze")
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
     exported = load_bfm(parent / "checkpoint")
-    args = argparse.Namespace(domain="pointmass_maze", seed=0, compile=False, precision="fp32", device="cpu")
+    args = argparse.Namespace(domain="pointmass_maze", seed=0, compile=False, precision="fp32", device="cpu", steps=40)
     config = dataclasses.replace(exported.config, discount=0.998, lr_forward=1e-4)
     _, trainer = _restore(FB, FBTrainer, parent / "checkpoint", exported, config, args, replay)
     assert trainer.num_updates == 20 and [g["lr"] for g in trainer.fb_optimizer.param_groups] == [1e-4, exported.config.lr_backward]

@@ -352,8 +352,8 @@ def test_clear_errors(bfm):
                          ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool")):
         with pytest.raises(TypeError, match=message):
             ReLA("BFMPolicy", ENV_ID, bfm=bfm, **bad)
-    # Named before the reward inference, whose error for another domain's buffer would only name a shape.
-    with pytest.raises(ValueError, match="pointmass_maze_fb: the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
+    # The reward inference names the domains (relabelling another domain's buffer would only fail on a shape).
+    with pytest.raises(ValueError, match="the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
         ReLA("BFMPolicy", "sb3_latent/walker-walk-v0", bfm="pointmass_maze_fb")
 
 

@@ -184,7 +184,8 @@ RUN_FILE = "run.json"
 def _restore(
     model_cls: type[BaseBFM], trainer_cls: type[BaseTrainer], checkpoint: Path, exported: BaseBFM, config: Any, args: argparse.Namespace, replay: OfflineReplay
 ) -> tuple[BaseBFM, BaseTrainer]:
-    """A model built with ``config`` and its trainer, in the state saved in ``checkpoint``."""
+    """A model built with ``config`` and its trainer, in the state saved in ``checkpoint``, which
+    must have fewer updates than ``--steps``."""
     if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
         raise SystemExit(f"{checkpoint}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
     model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(args.device)
@@ -193,6 +194,8 @@ def _restore(
         trainer.load_state_tensors(read_safetensors(checkpoint / TRAINER_FILE, torch_tensors=True), source=str(checkpoint / TRAINER_FILE))
     except (CheckpointError, ValueError) as error:
         raise SystemExit(str(error)) from error
+    if args.steps <= trainer.num_updates:  # a resume or a fork that would train nothing
+        raise SystemExit(f"--steps {args.steps} is the total update count, and {checkpoint} already has {trainer.num_updates}: ask for more")
     return model, trainer
 
 
@@ -261,8 +264,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if exported.preset is not None and exported.preset != args.preset:
             raise SystemExit(f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {checkpoint_dir}'s {exported.preset!r}")
         model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
-        if args.steps <= trainer.num_updates:
-            raise SystemExit(f"--steps {args.steps} is the total update count, and {checkpoint_dir} already has {trainer.num_updates}: ask for more")
     elif init_from is not None:
         try:
             exported = load_bfm(init_from, expected_kind=model_cls.kind)
@@ -280,8 +281,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
             raise SystemExit(f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight average on or off; keep it > 0 or 0")
         model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
-        if args.steps <= trainer.num_updates:
-            raise SystemExit(f"--steps {args.steps} is the total update count, and {init_from} already has {trainer.num_updates}: ask for more")
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)

@@ -130,11 +130,8 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         if env is None:
             return
         task_id = _task_id(env)
-        domain = parse_env_id(task_id)[0]
-        self._resolve_bfm(domain=domain)
+        self._resolve_bfm(domain=parse_env_id(task_id)[0])
         assert isinstance(self.bfm, BaseBFM)
-        # Before the reward inference below, whose error for a foreign model's buffer names only a shape.
-        self.bfm.check_domain(task_id, domain, source=self.bfm_source or type(self.bfm).__name__)
         if latent is not None:
             w_r = th.as_tensor(np.asarray(latent.w_r), dtype=th.float32)
             z_r = th.as_tensor(np.asarray(latent.z_r), dtype=th.float32)
