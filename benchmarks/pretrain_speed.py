@@ -2,6 +2,7 @@
 
     python benchmarks/pretrain_speed.py [--threads 2] [--seconds 10] [--models fb,hilp,psm]
     python benchmarks/pretrain_speed.py --profile [--threads 2]
+    python benchmarks/pretrain_speed.py --reference PATH [--threads 2] [--seconds 10] [--repeats 3]
 
 Rows: every model at its ``cpu`` and ``paper`` preset (pointmass dims: obs 4, action 2), and
 FB at the fixed comparison config (F/actor hidden 256 with towers of 128, B 256, batch 512, d = 100),
@@ -17,14 +18,26 @@ matmul FLOPs (``torch.utils.flop_counter``), the time of its matmul kernels and 
 kernels (``torch.profiler``), and the GFLOP/s that this CPU's matmuls reach alone at the
 update's shapes, i.e. how much of the update is matmul work and how close that work runs to
 the machine's own matmul speed.
+
+``--reference PATH`` instead times FB at the comparison config side by side with the public FB
+implementation of Meta Motivo (``metamotivo.fb.agent.FBAgent``; not shipped, CC BY-NC: PATH is
+the folder of a checkout that holds its ``metamotivo`` package) built at the same sizes (the
+parameter counts of F, B and the actor are checked equal) and fed the same random transitions.
+The two alternate window by window, so a drift of the machine's speed slows both alike; it
+prints each one's median and the median of the per-pair ratios (ours / reference).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import platform
+import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -98,6 +111,96 @@ def profile_update(updates: int = 30) -> None:
         print(f"a lone {m}x{k} @ {k}x{n} matmul: {2 * m * k * n * reps / (time.perf_counter() - start) / 1e9:.0f} GFLOP/s")
 
 
+class _ReferenceReplay:
+    """What ``FBAgent.update`` reads of a replay buffer (``buffer["train"].sample(n)``, a dict of
+    tensors), drawn from our random transitions with our sampler."""
+
+    def __init__(self, replay: OfflineReplay, generator: torch.Generator) -> None:
+        self.replay, self.generator = replay, generator
+
+    def __getitem__(self, key: str) -> "_ReferenceReplay":
+        return self
+
+    def sample(self, n: int) -> dict:
+        batch = self.replay.sample(n, self.generator)
+        return {"observation": batch.obs, "action": batch.action, "next": {"observation": batch.next_obs, "terminated": batch.discount[:, None] == 0}}
+
+
+def reference_agent(path: Path, config):
+    """Meta Motivo's ``FBAgent`` from the checkout at ``path``, at the sizes of ``config`` (the
+    comparison config): twin F heads, towers of hidden / 2, B with ``backward_layers`` hidden
+    layers, no observation normaliser (ours has none), no compilation."""
+    if not (path / "metamotivo" / "fb" / "agent.py").is_file():
+        raise SystemExit(f"--reference {path}: no metamotivo/fb/agent.py there (give the folder that holds the metamotivo package)")
+    if config.embedding_dim != config.hidden_dim // 2:
+        raise SystemExit(f"--reference: the reference's towers are hidden / 2 = {config.hidden_dim // 2} wide, the config's {config.embedding_dim}")
+    sys.path.insert(0, str(path))
+    from metamotivo.fb.agent import FBAgent
+
+    simple = {"hidden_dim": config.hidden_dim, "model": "simple", "hidden_layers": 1, "embedding_layers": 2}
+    kwargs = {
+        "model": {
+            "obs_dim": OBS_DIM,
+            "action_dim": ACTION_DIM,
+            "device": "cpu",
+            "norm_obs": False,
+            "archi": {
+                "z_dim": config.z_dim,
+                "norm_z": True,
+                "f": {**simple, "num_parallel": 2, "ensemble_mode": "batch"},
+                "b": {"hidden_dim": config.backward_hidden_dim, "hidden_layers": config.backward_layers, "norm": True},
+                "actor": simple,
+            },
+        },
+        "train": {"batch_size": config.batch_size, "discount": config.discount},
+        "compile": False,
+        "cudagraphs": False,
+    }
+    with contextlib.redirect_stdout(io.StringIO()):  # it prints a line per config field left at its default
+        agent = FBAgent(**kwargs)
+    ours = MODELS["fb"][0](OBS_DIM, ACTION_DIM, config)
+    for name, theirs in (("forward_net", agent._model._forward_map), ("backward_net", agent._model._backward_map), ("actor", agent._model._actor)):
+        count, reference_count = (sum(p.numel() for p in module.parameters()) for module in (getattr(ours, name), theirs))
+        if count != reference_count:
+            raise SystemExit(f"--reference: {name} has {count} parameters here and {reference_count} in the reference: not the same architecture")
+    return agent
+
+
+def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
+    """Print FB's updates/s at the comparison config next to the reference's, timed in alternating windows."""
+    config = comparison_config()
+    replay = random_replay()
+    model_cls, trainer_cls = MODELS["fb"]
+    trainer = trainer_cls(model_cls(OBS_DIM, ACTION_DIM, config), seed=0)
+    agent = reference_agent(path, config)
+    reference_replay = _ReferenceReplay(replay, torch.Generator().manual_seed(1))
+    steps = iter(range(10**12))
+
+    def ours() -> None:
+        trainer.update(replay.sample(config.batch_size, trainer.generator))
+
+    def reference() -> None:
+        agent.update(reference_replay, next(steps))
+
+    def window(update) -> float:
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            update()
+            count += 1
+        return count / (time.perf_counter() - start)
+
+    for _ in range(5):
+        ours()
+        reference()
+    pairs = [(window(ours), window(reference)) for _ in range(repeats)]
+    print(f"comparison config: batch {config.batch_size}, hidden {config.hidden_dim}, towers {config.embedding_dim}, B {config.backward_hidden_dim}, d = {config.z_dim}")
+    print("| implementation | updates/s per window | median |")
+    print("|---|---|---|")
+    for label, rates in (("sb3_latent FBTrainer", [a for a, _ in pairs]), (f"reference FBAgent ({path})", [b for _, b in pairs])):
+        print(f"| {label} | {' / '.join(f'{r:.1f}' for r in rates)} | {statistics.median(rates):.1f} |")
+    print(f"ours / reference, median of the {repeats} pairs: {statistics.median(a / b for a, b in pairs):.2f}x")
+
+
 def updates_per_second(
     model_name: str, config, seconds: float, compile: bool = False, precision: str = "fp32", warmup: int = 5, repeats: int = 1
 ) -> float:
@@ -125,11 +228,15 @@ def main() -> None:
     parser.add_argument("--models", default=",".join(MODELS))
     parser.add_argument("--skip-paper", action="store_true", help="leave out the (slow) paper presets")
     parser.add_argument("--profile", action="store_true", help="take one FB update at the comparison config apart instead (uses --threads only)")
+    parser.add_argument("--reference", type=Path, default=None, help="a checkout holding the metamotivo package: time its FBAgent beside ours instead")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")
     if args.profile:
         profile_update()
+        return
+    if args.reference is not None:
+        compare_with_reference(args.reference, args.seconds, args.repeats)
         return
     print("| model | config | batch | hidden | d | compiled | fp32 matmul precision | updates/s |")
     print("|---|---|---|---|---|---|---|---|")
