@@ -22,9 +22,11 @@ the machine's own matmul speed.
 ``--reference PATH`` instead times FB at the comparison config side by side with the public FB
 implementation of Meta Motivo (``metamotivo.fb.agent.FBAgent``; not shipped, CC BY-NC: PATH is
 the folder of a checkout that holds its ``metamotivo`` package) built at the same sizes (the
-parameter counts of F, B and the actor are checked equal) and fed the same random transitions.
-The two alternate window by window, so a drift of the machine's speed slows both alike; it
-prints each one's median and the median of the per-pair ratios (ours / reference).
+parameter counts of F, B and the actor are checked equal) and twin-head pessimism, and fed the
+same random transitions. The two alternate window by window, so that a slow spell of the
+machine falls on both; short windows and many pairs damp it further. It prints each one's
+matmul FLOPs per update and median rate, and the per-pair ratios (ours / reference): median,
+quartiles and range.
 """
 
 from __future__ import annotations
@@ -33,16 +35,20 @@ import argparse
 import contextlib
 import dataclasses
 import io
+import itertools
 import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from sb3_latent.bfm import OfflineReplay
+from sb3_latent.bfm.fb import FBConfig
 from sb3_latent.bfm.train import MODELS
 
 OBS_DIM, ACTION_DIM = 4, 2
@@ -59,7 +65,7 @@ def random_replay(n: int = 100_000) -> OfflineReplay:
     )
 
 
-def comparison_config():
+def comparison_config() -> FBConfig:
     """FB at the fixed comparison config (F/actor 256 wide with towers of 128, B 256, batch 512, d = 100)."""
     return dataclasses.replace(
         MODELS["fb"][0].config_class.preset("cpu"), z_dim=100, hidden_dim=256, embedding_dim=128, backward_hidden_dim=256, batch_size=512
@@ -119,24 +125,33 @@ class _ReferenceReplay:
         self.replay, self.generator = replay, generator
 
     def __getitem__(self, key: str) -> "_ReferenceReplay":
+        if key != "train":
+            raise KeyError(f"the reference asked for replay[{key!r}]: only 'train' is provided")
         return self
 
-    def sample(self, n: int) -> dict:
+    def sample(self, n: int) -> dict[str, Any]:
         batch = self.replay.sample(n, self.generator)
+        # terminated is [n, 1], as FBAgent reads it: its discount then scales row i of the [n, n] measure by transition i's.
         return {"observation": batch.obs, "action": batch.action, "next": {"observation": batch.next_obs, "terminated": batch.discount[:, None] == 0}}
 
 
-def reference_agent(path: Path, config):
-    """Meta Motivo's ``FBAgent`` from the checkout at ``path``, at the sizes of ``config`` (the
-    comparison config): twin F heads, towers of hidden / 2, B with ``backward_layers`` hidden
-    layers, no observation normaliser (ours has none), no compilation."""
+def reference_agent(path: Path, config: FBConfig) -> Any:
+    """Meta Motivo's ``FBAgent`` from the checkout at ``path``, with the sizes and losses of
+    ``config`` (the comparison config): twin F heads, towers of hidden / 2, B with
+    ``backward_layers`` hidden layers, the same twin-head pessimism (its penalty is on
+    ``|head_1 - head_2|``, ours on half of it), no observation normaliser (ours has none), no
+    compilation. One difference is left: its actor step evaluates F at a noisy action, ours at
+    pi's own (same cost)."""
     if not (path / "metamotivo" / "fb" / "agent.py").is_file():
         raise SystemExit(f"--reference {path}: no metamotivo/fb/agent.py there (give the folder that holds the metamotivo package)")
     if config.embedding_dim != config.hidden_dim // 2:
         raise SystemExit(f"--reference: the reference's towers are hidden / 2 = {config.hidden_dim // 2} wide, the config's {config.embedding_dim}")
     sys.path.insert(0, str(path))
+    import metamotivo
     from metamotivo.fb.agent import FBAgent
 
+    if not Path(metamotivo.__file__).resolve().is_relative_to(path.resolve()):
+        raise SystemExit(f"--reference {path}: Python imports metamotivo from {metamotivo.__file__}, not from that folder")
     simple = {"hidden_dim": config.hidden_dim, "model": "simple", "hidden_layers": 1, "embedding_layers": 2}
     kwargs = {
         "model": {
@@ -152,12 +167,24 @@ def reference_agent(path: Path, config):
                 "actor": simple,
             },
         },
-        "train": {"batch_size": config.batch_size, "discount": config.discount},
+        "train": {
+            "batch_size": config.batch_size,
+            "discount": config.discount,
+            "fb_pessimism_penalty": config.target_pessimism / 2,
+            "actor_pessimism_penalty": config.actor_pessimism / 2,
+        },
         "compile": False,
         "cudagraphs": False,
     }
-    with contextlib.redirect_stdout(io.StringIO()):  # it prints a line per config field left at its default
+    # It prints a line per config field left at its default (and would print one for a misspelt
+    # field): the checks below catch what such a typo would change.
+    with contextlib.redirect_stdout(io.StringIO()):
         agent = FBAgent(**kwargs)
+    train = agent.cfg.train
+    taken = {"batch_size": train.batch_size, "discount": train.discount, "fb_pessimism_penalty": train.fb_pessimism_penalty,
+             "actor_pessimism_penalty": train.actor_pessimism_penalty}
+    if taken != kwargs["train"] or not isinstance(agent._model._obs_normalizer, torch.nn.Identity):
+        raise SystemExit(f"--reference: the agent did not take the settings asked for (asked {kwargs['train']} without a normaliser, got {taken}, {agent._model._obs_normalizer})")
     ours = MODELS["fb"][0](OBS_DIM, ACTION_DIM, config)
     for name, theirs in (("forward_net", agent._model._forward_map), ("backward_net", agent._model._backward_map), ("actor", agent._model._actor)):
         count, reference_count = (sum(p.numel() for p in module.parameters()) for module in (getattr(ours, name), theirs))
@@ -167,14 +194,17 @@ def reference_agent(path: Path, config):
 
 
 def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
-    """Print FB's updates/s at the comparison config next to the reference's, timed in alternating windows."""
+    """Print FB's updates/s at the comparison config next to the reference's, timed in
+    alternating windows, the per-pair ratios, and each one's matmul FLOPs per update."""
+    from torch.utils.flop_counter import FlopCounterMode
+
     config = comparison_config()
     replay = random_replay()
     model_cls, trainer_cls = MODELS["fb"]
     trainer = trainer_cls(model_cls(OBS_DIM, ACTION_DIM, config), seed=0)
     agent = reference_agent(path, config)
     reference_replay = _ReferenceReplay(replay, torch.Generator().manual_seed(1))
-    steps = iter(range(10**12))
+    steps = itertools.count()
 
     def ours() -> None:
         trainer.update(replay.sample(config.batch_size, trainer.generator))
@@ -182,23 +212,31 @@ def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
     def reference() -> None:
         agent.update(reference_replay, next(steps))
 
-    def window(update) -> float:
+    def window(update: Callable[[], None]) -> float:
         count, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds:
             update()
             count += 1
         return count / (time.perf_counter() - start)
 
-    for _ in range(5):
-        ours()
-        reference()
+    flops = {}
+    for name, update in (("ours", ours), ("reference", reference)):
+        for _ in range(5):
+            update()
+        with FlopCounterMode(display=False) as counter:
+            update()
+        flops[name] = counter.get_total_flops() / 1e9
     pairs = [(window(ours), window(reference)) for _ in range(repeats)]
+    ratios = sorted(a / b for a, b in pairs)
     print(f"comparison config: batch {config.batch_size}, hidden {config.hidden_dim}, towers {config.embedding_dim}, B {config.backward_hidden_dim}, d = {config.z_dim}")
-    print("| implementation | updates/s per window | median |")
-    print("|---|---|---|")
-    for label, rates in (("sb3_latent FBTrainer", [a for a, _ in pairs]), (f"reference FBAgent ({path})", [b for _, b in pairs])):
-        print(f"| {label} | {' / '.join(f'{r:.1f}' for r in rates)} | {statistics.median(rates):.1f} |")
-    print(f"ours / reference, median of the {repeats} pairs: {statistics.median(a / b for a, b in pairs):.2f}x")
+    print("| implementation | matmul GFLOP per update | updates/s, median of the windows | range |")
+    print("|---|---|---|---|")
+    for label, name, rates in (("sb3_latent FBTrainer", "ours", [a for a, _ in pairs]), (f"reference FBAgent ({path})", "reference", [b for _, b in pairs])):
+        print(f"| {label} | {flops[name]:.2f} | {statistics.median(rates):.1f} | {min(rates):.1f}-{max(rates):.1f} |")
+    print(
+        f"ours / reference over {repeats} pairs of {seconds:g} s windows: median {statistics.median(ratios):.2f}x, "
+        f"quartiles {ratios[len(ratios) // 4]:.2f}-{ratios[(3 * len(ratios)) // 4]:.2f}, range {ratios[0]:.2f}-{ratios[-1]:.2f}"
+    )
 
 
 def updates_per_second(
