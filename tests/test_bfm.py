@@ -118,6 +118,34 @@ def test_resume_reproduces_uninterrupted_training(tmp_path, replay):
     assert got == expected
 
 
+def test_a_state_from_another_device_reseeds_the_generator(replay):
+    """A run moved between CPU and GPU: the other kind of generator's state cannot be set, so the
+    generator is re-seeded from it (the same seed each time), with a warning; the rest is restored.
+    Simulated on the CPU: a CUDA generator's state is 16 bytes, recorded as "cuda"."""
+    trainer = FBTrainer(make_model(), seed=3)
+    for _ in range(3):
+        trainer.update(replay.sample(TINY.batch_size, trainer.generator))
+    tensors = trainer.state_tensors()
+    assert bytes(tensors["generator_device"].tolist()) == b"cpu"
+    tensors["generator_device"] = torch.tensor(list(b"cuda"), dtype=torch.uint8)
+    tensors["generator_state"] = torch.arange(16, dtype=torch.uint8)
+    draws = []
+    for _ in range(2):
+        resumed = FBTrainer(FBModel(OBS_DIM, ACTION_DIM, TINY), seed=99)
+        with pytest.warns(UserWarning, match="random-number state is a cuda generator's and this run is on cpu"):
+            resumed.load_state_tensors(dict(tensors))
+        assert resumed.num_updates == 3
+        draws.append(torch.rand(4, generator=resumed.generator))
+    assert torch.equal(draws[0], draws[1])
+    assert not torch.equal(draws[0], torch.rand(4, generator=torch.Generator().manual_seed(99)))
+    # A checkpoint from before the device was recorded restores its generator exactly, as before.
+    tensors = trainer.state_tensors()
+    del tensors["generator_device"]
+    resumed = FBTrainer(FBModel(OBS_DIM, ACTION_DIM, TINY), seed=99)
+    resumed.load_state_tensors(tensors)
+    assert torch.equal(torch.rand(4, generator=resumed.generator), torch.rand(4, generator=trainer.generator))
+
+
 @pytest.fixture
 def checkpoint(tmp_path):
     path = tmp_path / "ckpt"

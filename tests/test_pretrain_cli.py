@@ -7,6 +7,7 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
+import torch
 
 from sb3_latent.bfm import CheckpointError, FBModel, FBTrainer, load_bfm
 from sb3_latent.bfm.pretrained import export_model
@@ -72,6 +73,13 @@ def test_bad_arguments_are_named(dataset, tmp_path):
         train(dataset, tmp_path / "typo", 10, "--resume")
     with pytest.raises(SystemExit, match="observations have 4 dims, expected 24 for domain walker"):
         main(["--model", "fb", "--domain", "walker", "--dataset", str(dataset), "--steps", "10", "--out", str(tmp_path / "d")])
+    # A bad --device is named before the dataset is read (this one does not exist).
+    missing = ["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(tmp_path / "no_data"), "--steps", "10", "--out", str(tmp_path / "e")]
+    with pytest.raises(SystemExit, match="--device 'gpu' is not usable here"):
+        main([*missing, "--device", "gpu"])
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="--device 'cuda' is not usable here"):
+            main([*missing, "--device", "cuda"])
 
 
 def test_resuming_never_loses_what_was_saved(dataset, tmp_path):

@@ -203,6 +203,11 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
 
+    try:
+        # Before anything is read: a paper-sized dataset takes minutes to load.
+        torch.empty(0, device=args.device)
+    except (RuntimeError, AssertionError) as error:
+        raise SystemExit(f"--device {args.device!r} is not usable here ({error})") from error
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.set_float32_matmul_precision(args.matmul_precision)

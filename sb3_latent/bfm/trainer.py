@@ -5,6 +5,8 @@ from __future__ import annotations
 import abc
 import copy
 import functools
+import hashlib
+import warnings
 
 import torch
 
@@ -16,6 +18,9 @@ TRAINER_FILE = "trainer.safetensors"
 
 class BaseTrainer(abc.ABC):
     """Owns the trainable copy of a BFM, its target networks and optimisers.
+
+    Build it after moving the model to its device: the generator, the autocast device and the
+    optimisers follow ``model.device`` at construction.
 
     :param model: the model to train (trained in place).
     :param seed: seeds the trainer's own generator (latent sampling, noise, batches).
@@ -132,8 +137,29 @@ class BaseTrainer(abc.ABC):
             for index, state in optimizer.state_dict()["state"].items():
                 tensors.update({f"{name}.{index}.{key}": torch.as_tensor(value) for key, value in state.items()})
         tensors["generator_state"] = self.generator.get_state()
+        # A CPU generator's state cannot seed a CUDA one (nor the reverse): record which it is.
+        tensors["generator_device"] = torch.tensor(list(self.generator.device.type.encode()), dtype=torch.uint8)
         tensors["num_updates"] = torch.tensor(self.num_updates, dtype=torch.int64)
         return tensors
+
+    def _restore_generator(self, tensors: dict[str, torch.Tensor], source: str) -> None:
+        """Set the generator to the saved state; a state saved on another kind of device (a run
+        moved between CPU and GPU) re-seeds it from a hash of that state instead, with a warning:
+        the run goes on, with random draws of its own. Checkpoints from before the device was
+        recorded count as made on this device."""
+        state = tensors["generator_state"]
+        saved_device = bytes(tensors["generator_device"].tolist()).decode() if "generator_device" in tensors else self.generator.device.type
+        if saved_device == self.generator.device.type:
+            self.generator.set_state(state)
+            return
+        seed = int.from_bytes(hashlib.sha256(state.numpy().tobytes()).digest()[:8], "little")
+        self.generator.manual_seed(seed)
+        warnings.warn(
+            f"{source}: its random-number state is a {saved_device} generator's and this run is on "
+            f"{self.generator.device.type}: the generator is re-seeded from it, so the random draws from here on "
+            "differ from those of a run left on one device",
+            stacklevel=3,
+        )
 
     def load_state_tensors(self, tensors: dict[str, torch.Tensor], source: str = TRAINER_FILE) -> None:
         """Restore :meth:`state_tensors`; ``source`` names the file in error messages."""
@@ -159,7 +185,7 @@ class BaseTrainer(abc.ABC):
                 if lacking or (state and len(state) != n_params):
                     raise ValueError(f"optimiser {name!r}: state of {len(state)} of its {n_params} parameters, lacking {lacking}")
                 optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
-            self.generator.set_state(tensors["generator_state"])
+            self._restore_generator(tensors, source)
             self.num_updates = int(tensors["num_updates"])
         except (KeyError, RuntimeError, ValueError) as error:
             raise ValueError(f"{source}: trainer state does not fit this model ({error})") from error
