@@ -19,8 +19,8 @@ TRAINER_FILE = "trainer.safetensors"
 class BaseTrainer(abc.ABC):
     """Owns the trainable copy of a BFM, its target networks and optimisers.
 
-    Build it after moving the model to its device: the generator and the autocast device are
-    taken from ``model.device`` at construction.
+    Build it after moving the model to its device: the generator, the autocast device and the
+    trainers' own networks (PSM's decomposition) are placed on ``model.device`` at construction.
 
     :param model: the model to train (trained in place).
     :param seed: seeds the trainer's own generator (latent sampling, noise, batches).
