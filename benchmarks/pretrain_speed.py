@@ -117,6 +117,15 @@ def profile_update(updates: int = 30) -> None:
         print(f"a lone {m}x{k} @ {k}x{n} matmul: {2 * m * k * n * reps / (time.perf_counter() - start) / 1e9:.0f} GFLOP/s")
 
 
+def window_rate(update: Callable[[], object], seconds: float) -> float:
+    """Calls of ``update`` per second over one window of ``seconds``."""
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        update()
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
 class _ReferenceReplay:
     """What ``FBAgent.update`` reads of a replay buffer (``buffer["train"].sample(n)``, a dict of
     tensors), drawn from our random transitions with our sampler."""
@@ -212,13 +221,6 @@ def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
     def reference() -> None:
         agent.update(reference_replay, next(steps))
 
-    def window(update: Callable[[], None]) -> float:
-        count, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            update()
-            count += 1
-        return count / (time.perf_counter() - start)
-
     flops = {}
     for name, update in (("ours", ours), ("reference", reference)):
         for _ in range(5):
@@ -226,7 +228,7 @@ def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
         with FlopCounterMode(display=False) as counter:
             update()
         flops[name] = counter.get_total_flops() / 1e9
-    pairs = [(window(ours), window(reference)) for _ in range(repeats)]
+    pairs = [(window_rate(ours, seconds), window_rate(reference, seconds)) for _ in range(repeats)]
     ratios = sorted(a / b for a, b in pairs)
     print(f"comparison config: batch {config.batch_size}, hidden {config.hidden_dim}, towers {config.embedding_dim}, B {config.backward_hidden_dim}, d = {config.z_dim}")
     print("| implementation | matmul GFLOP per update | updates/s, median of the windows | range |")
@@ -248,13 +250,7 @@ def updates_per_second(
     trainer = trainer_cls(model_cls(OBS_DIM, ACTION_DIM, config), seed=0, compile=compile, precision=precision)
     for _ in range(warmup):
         trainer.update(replay.sample(config.batch_size, trainer.generator))
-    rates = []
-    for _ in range(repeats):
-        count, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            trainer.update(replay.sample(config.batch_size, trainer.generator))
-            count += 1
-        rates.append(count / (time.perf_counter() - start))
+    rates = [window_rate(lambda: trainer.update(replay.sample(config.batch_size, trainer.generator)), seconds) for _ in range(repeats)]
     return float(np.median(rates))
 
 
