@@ -300,6 +300,36 @@ def test_collect_all_domains(tmp_path: Path, domain: str, explorer: str, obs_dim
     assert transitions.physics.dtype == np.float64
 
 
+def test_collect_batched_rnd_writes_whole_rounds_and_resumes(tmp_path: Path) -> None:
+    from sb3_latent.data.collect import CollectConfig, collect
+
+    def config(episodes: int) -> CollectConfig:
+        return CollectConfig(domain="walker", explorer="rnd", episodes=episodes, out=tmp_path, episode_length=15, n_envs=3, train_freq=1)
+
+    first = collect(config(5), progress=False)
+    assert len(first.files) == 5 and first.existing == 0
+    saved = {path: path.read_bytes() for path in first.files}
+    episodes = [read_episode(path) for path in first.files]
+    # The copies run side by side from different seeds: no two episodes are the same.
+    assert len({episode.action.tobytes() for episode in episodes}) == 5
+    for episode in episodes:
+        assert episode.observation.shape == (16, 24) and np.all(np.abs(episode.action) <= 1)
+    resumed = collect(config(7), progress=False)
+    assert resumed.existing == 5 and len(resumed.files) == 2
+    assert all(path.read_bytes() == data for path, data in saved.items())
+    assert len(load_transitions(config(7).buffer_dir)) == 7 * 15
+
+
+@pytest.mark.parametrize("key, value", [("n_envs", 4), ("train_freq", 1), ("gradient_steps", 2)])
+def test_collect_batching_settings_are_rnd_only(tmp_path: Path, key: str, value: int) -> None:
+    from sb3_latent.data.collect import CollectConfig
+
+    with pytest.raises(ValueError, match=key):
+        CollectConfig(domain="walker", explorer="hold", episodes=1, out=tmp_path, **{key: value})
+    with pytest.raises(ValueError, match=key):
+        CollectConfig(domain="walker", explorer="rnd", episodes=1, out=tmp_path, **{key: 0})
+
+
 def test_collect_rejects_start_outside_pointmass(tmp_path: Path) -> None:
     from sb3_latent.data.collect import CollectConfig
 

@@ -11,9 +11,13 @@ given. A run is resumable: it counts the episodes already there and
 collects only the missing ones, under new indices, never overwriting a file. A resumed
 ``rnd`` run starts a fresh agent (the agent is not saved), with a seed derived from
 ``--seed`` and the number of episodes already there.
+
+``rnd`` on locomotion is fastest batched: ``--n-envs 16 --train-freq 1 --gradient-steps 1``
+steps 16 copies together and takes one TD3 (and RND) update per 16 transitions.
 """
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,11 +26,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 import sb3_latent.envs
 from sb3_latent.data.exorl import Episode, buffer_dir, episode_files, parse_episode_name, write_episode
-from sb3_latent.data.explorers import EXPLORERS, EpisodeRecorder, make_explorer
+from sb3_latent.data.explorers import EXPLORERS, EpisodeRecorder, RNDExplorerConfig, make_explorer
 
 __all__ = ["CollectConfig", "CollectResult", "collect", "main"]
 
@@ -46,6 +51,11 @@ class CollectConfig:
     :param episode_length: steps per episode
     :param name: dataset directory name under the domain; default: the explorer's name,
         suffixed with ``_<start>`` when ``start`` is given
+    :param n_envs: ``rnd`` only: copies of the env stepped together (an SB3 ``DummyVecEnv``),
+        so that the agent acts on a batch and updates once per ``n_envs * train_freq`` transitions
+    :param train_freq: ``rnd`` only: steps of the batch of copies between updates; default: the
+        explorer's (:class:`~sb3_latent.data.explorers.RNDExplorerConfig`)
+    :param gradient_steps: ``rnd`` only: gradient steps per update; default: the explorer's
     """
 
     domain: str
@@ -57,6 +67,9 @@ class CollectConfig:
     seed: int = 0
     episode_length: int = 1000
     name: str | None = None
+    n_envs: int = 1
+    train_freq: int | None = None
+    gradient_steps: int | None = None
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -70,6 +83,14 @@ class CollectConfig:
             raise ValueError(f"start={self.start!r} is only for pointmass_maze, not {self.domain}")
         if self.episodes < 0 or self.episode_length < 1:
             raise ValueError(f"Need episodes >= 0 and episode_length >= 1, got {self.episodes}, {self.episode_length}")
+        for key in ("n_envs", "train_freq", "gradient_steps"):
+            value = getattr(self, key)
+            if value is not None and value < 1:
+                raise ValueError(f"{key} must be at least 1, got {value}")
+        rnd_only = {"n_envs": self.n_envs != 1, "train_freq": self.train_freq is not None, "gradient_steps": self.gradient_steps is not None}
+        if self.explorer != "rnd" and any(rnd_only.values()):
+            keys = [key for key, given in rnd_only.items() if given]
+            raise ValueError(f"{', '.join(keys)}: only the rnd explorer takes these (it is the one that learns), not {self.explorer}")
 
     @property
     def buffer_dir(self) -> Path:
@@ -110,7 +131,6 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
 
     task = config.task or sb3_latent.envs.TASKS[config.domain][0]
     env_kwargs = {} if config.start is None else {"start": config.start}
-    env = gym.make(sb3_latent.envs.env_id(config.domain, task), max_episode_steps=config.episode_length, **env_kwargs)
     files: list[Path] = []
     bar = tqdm(
         total=config.episodes,
@@ -125,11 +145,27 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
             files.append(write_episode(directory, episode, idx=next_idx + len(files)))
             bar.update(1)
 
-    recorder = EpisodeRecorder(env, on_episode=write)
-    explorer = make_explorer(config.explorer, recorder, seed=seed)
+    def make_recorder() -> EpisodeRecorder:
+        env = gym.make(sb3_latent.envs.env_id(config.domain, task), max_episode_steps=config.episode_length, **env_kwargs)
+        return EpisodeRecorder(env, on_episode=write)
+
+    kwargs = {}
+    if config.explorer == "rnd":
+        settings = {key: getattr(config, key) for key in ("train_freq", "gradient_steps") if getattr(config, key) is not None}
+        kwargs["config"] = dataclasses.replace(RNDExplorerConfig(), **settings)
+    if config.n_envs > 1:
+        # Copies run side by side, so whole rounds of n_envs episodes are collected.
+        env = DummyVecEnv([make_recorder] * config.n_envs)
+        recorders = list(env.envs)
+        total_steps = -(-missing // config.n_envs) * config.n_envs * config.episode_length
+    else:
+        env = make_recorder()
+        recorders = [env]
+        total_steps = missing * config.episode_length
+    explorer = make_explorer(config.explorer, env, seed=seed, **kwargs)
     start_time = time.perf_counter()
     try:
-        explorer.explore(missing * config.episode_length)
+        explorer.explore(total_steps)
     finally:
         bar.close()
         env.close()
@@ -137,7 +173,7 @@ def collect(config: CollectConfig, progress: bool = True) -> CollectResult:
     if len(files) != missing:
         raise RuntimeError(
             f"The {config.explorer} explorer finished {len(files)} of {missing} episodes in "
-            f"{missing * config.episode_length} steps ({recorder.dropped_steps} steps dropped in cut-short episodes)"
+            f"{total_steps} steps ({sum(r.dropped_steps for r in recorders)} steps dropped in cut-short episodes)"
         )
     return CollectResult(files=files, existing=len(existing), wall_time=wall_time)
 
@@ -159,6 +195,9 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
     parser.add_argument("--seed", default=0, type=int)
     parser.add_argument("--episode-length", default=1000, type=int, help="steps per episode (default 1000)")
     parser.add_argument("--name", default=None, help="dataset directory name; default: the explorer's name (+ _uniform)")
+    parser.add_argument("--n-envs", default=1, type=int, help="rnd: env copies stepped as one batch (default 1)")
+    parser.add_argument("--train-freq", default=None, type=int, help="rnd: batch steps between updates (default: the explorer's, 2)")
+    parser.add_argument("--gradient-steps", default=None, type=int, help="rnd: gradient steps per update (default 1)")
     parser.add_argument("--threads", default=1, type=int, help="torch threads (rnd's small networks are fastest on 1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
@@ -173,6 +212,9 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
         seed=args.seed,
         episode_length=args.episode_length,
         name=args.name,
+        n_envs=args.n_envs,
+        train_freq=args.train_freq,
+        gradient_steps=args.gradient_steps,
     )
     result = collect(config, progress=not args.no_progress)
     print(

@@ -212,6 +212,10 @@ class RNDExplorerConfig:
     """
     Settings of the ``rnd`` explorer: an SB3 TD3 agent on the RND intrinsic reward.
 
+    With a vectorised env of ``n`` copies (:func:`~sb3_latent.data.collect.collect` with
+    ``n_envs``), ``train_freq`` counts steps of the whole batch, i.e. ``n`` transitions each:
+    ``gradient_steps / (n * train_freq)`` updates per transition.
+
     :param net_arch: hidden layer widths of TD3's actor and critics
     :param learning_rate: TD3 learning rate
     :param buffer_size: replay buffer capacity, in transitions
