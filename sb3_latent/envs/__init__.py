@@ -1,4 +1,5 @@
-"""The 19 DMC evaluation tasks as Gymnasium envs, physics snapshot/restore and reward relabelling."""
+"""The 19 DMC evaluation tasks as Gymnasium envs, physics snapshot/restore, reward relabelling, and
+tasks from a user's reward (:func:`register_task`, :func:`combine`)."""
 
 import warnings
 
@@ -8,9 +9,18 @@ with warnings.catch_warnings():
     # dm_control probes its GL backends on import; without a display GLFW warns although
     # nothing here renders (rendering users set MUJOCO_GL=egl or osmesa).
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
+    from sb3_latent.envs.custom import combine, register_task
     from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
     from sb3_latent.envs.relabel import relabel
-    from sb3_latent.envs.suite import EPISODE_STEPS, TASKS, all_env_ids, env_id, make_physics_env, parse_env_id
+    from sb3_latent.envs.suite import (
+        EPISODE_STEPS,
+        TASKS,
+        all_env_ids,
+        env_id,
+        make_physics_env,
+        parse_env_id,
+        task_names,
+    )
     from sb3_latent.envs.vector import DMCVectorEnv
 
 __all__ = [
@@ -19,25 +29,28 @@ __all__ = [
     "DMCTaskEnv",
     "DMCVectorEnv",
     "all_env_ids",
+    "combine",
     "env_id",
     "flatten_observation",
     "make_physics_env",
     "parse_env_id",
     "register_envs",
+    "register_task",
     "relabel",
+    "task_names",
 ]
 
 
 def register_envs() -> None:
-    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks (``gym.make`` and ``gym.make_vec``),
-    and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
+    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks and the registered ones
+    (``gym.make`` and ``gym.make_vec``), and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
     (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
     any other with ``gym.make(id, bfm=path)``)."""
     # Imported here: the latent env itself imports this package.
     from sb3_latent.latent_env import latent_env_id
 
-    for domain, tasks in TASKS.items():
-        for task in tasks:
+    for domain in TASKS:
+        for task in task_names(domain):
             id = env_id(domain, task)
             if id not in gym.registry:
                 gym.register(

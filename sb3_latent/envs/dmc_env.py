@@ -28,7 +28,7 @@ def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
 
 class DMCTaskEnv(DmControlCompatibilityV0):
     """
-    One of the 19 tasks as a Gymnasium env.
+    One of the 19 tasks, or a task of :func:`~sb3_latent.envs.register_task`, as a Gymnasium env.
 
     Observations are the task's observation dict flattened to float32, actions a float32
     Box in [-1, 1] passed to MuJoCo unchanged (MuJoCo clamps them to each actuator's
@@ -43,7 +43,7 @@ class DMCTaskEnv(DmControlCompatibilityV0):
     computes from the previous control.)
 
     :param domain: one of the keys of :data:`~sb3_latent.envs.TASKS`
-    :param task: one of the tasks of that domain
+    :param task: one of the tasks of that domain, or a registered one
     :param render_mode: ``None`` or ``"rgb_array"`` (needs a MuJoCo GL backend)
     :param render_kwargs: passed to ``physics.render`` (``width``, ``height``, ``camera_id``)
     :param task_kwargs: pointmass only: ``reach_margin`` and ``start``

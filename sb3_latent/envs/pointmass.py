@@ -177,9 +177,36 @@ def batch_reward(task: str, reach_margin: float = DEFAULT_REACH_MARGIN) -> Batch
     return others[task]
 
 
-class PointMassMaze(base.Task):
+class MazeTask(base.Task):
     """
-    A pointmass maze task.
+    The maze's start states and observations, without a reward: the base of :class:`PointMassMaze`
+    and of the pointmass tasks of :func:`~sb3_latent.envs.register_task`.
+
+    :param start: see :func:`sample_start`
+    :param random: seed or generator of the start states
+    """
+
+    def __init__(self, start: str = "task", random: int | np.random.RandomState | None = None) -> None:
+        if start not in START_MODES:
+            raise ValueError(f"Unknown start mode {start!r}, expected one of {START_MODES}")
+        self.start = start
+        super().__init__(random=random)
+
+    def initialize_episode(self, physics: mujoco.Physics) -> None:
+        physics.data.qpos[:] = sample_start(self.random, self.start)
+        physics.data.qvel[:] = 0.0
+        super().initialize_episode(physics)
+
+    def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
+        obs = collections.OrderedDict()
+        obs["position"] = physics.data.qpos.copy()
+        obs["velocity"] = physics.data.qvel.copy()
+        return obs
+
+
+class PointMassMaze(MazeTask):
+    """
+    One of the seven pointmass maze tasks.
 
     :param task: one of :data:`TASK_NAMES`
     :param reach_margin: see :func:`batch_reward`
@@ -194,22 +221,8 @@ class PointMassMaze(base.Task):
         start: str = "task",
         random: int | np.random.RandomState | None = None,
     ) -> None:
-        if start not in START_MODES:
-            raise ValueError(f"Unknown start mode {start!r}, expected one of {START_MODES}")
         self.reward_fn = batch_reward(task, reach_margin)
-        self.start = start
-        super().__init__(random=random)
-
-    def initialize_episode(self, physics: mujoco.Physics) -> None:
-        physics.data.qpos[:] = sample_start(self.random, self.start)
-        physics.data.qvel[:] = 0.0
-        super().initialize_episode(physics)
-
-    def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
-        obs = collections.OrderedDict()
-        obs["position"] = physics.data.qpos.copy()
-        obs["velocity"] = physics.data.qvel.copy()
-        return obs
+        super().__init__(start=start, random=random)
 
     def get_reward(self, physics: mujoco.Physics) -> float:
         data = physics.data

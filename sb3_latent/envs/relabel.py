@@ -4,7 +4,8 @@ import functools
 
 import numpy as np
 
-from sb3_latent.envs.suite import TaskEnvironment, make_physics_env, parse_env_id
+from sb3_latent.envs.pointmass import PointMassMaze
+from sb3_latent.envs.suite import REGISTERED_TASKS, TaskEnvironment, make_physics_env, parse_env_id
 
 
 @functools.lru_cache(maxsize=None)
@@ -20,7 +21,9 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
     Row ``i`` is the step that ended in ``physics_states[i]`` after ``actions[i]``: the result is
     the reward the env returned for that step. Pointmass is scored in one vectorised call; the
     other domains set each state in ``physics.reset_context()`` (which runs the forward
-    computations that fill the sensors) with the control set, then call the task reward.
+    computations that fill the sensors) with the control set, then call the task reward. A task
+    of :func:`~sb3_latent.envs.register_task` is scored by its batched reward if it has one, else
+    the same way (:meth:`~sb3_latent.envs.custom.RegisteredTask.relabel`).
 
     :param env_id: a registered id such as ``sb3_latent/walker-flip-v0``
     :param physics_states: ``physics.get_state()`` rows, shape ``[N, state_size]``
@@ -41,7 +44,10 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
             f"{env_id}: expected actions of shape [{len(physics_states)}, {action_dim}] (one per state), "
             f"got shape {actions.shape}"
         )
-    if domain == "pointmass_maze":
+    if task in REGISTERED_TASKS[domain]:
+        # Looked up on every call: registering the name again replaces the reward.
+        return REGISTERED_TASKS[domain][task].relabel(env.physics, physics_states, actions)
+    if isinstance(env.task, PointMassMaze):
         return env.task.reward_fn(physics_states[:, :2], physics_states[:, 2:4], actions)
     physics, task_obj = env.physics, env.task
     rewards = np.empty(len(physics_states))

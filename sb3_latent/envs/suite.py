@@ -1,4 +1,7 @@
-"""The 19 tasks as dm_control environments: stock suite tasks, the custom ones of TASKS.md, the maze."""
+"""The 19 tasks as dm_control environments: stock suite tasks, the custom ones of TASKS.md, the maze;
+and the tasks a user registers (:mod:`sb3_latent.envs.custom`)."""
+
+from typing import Any
 
 import dm_env
 import mujoco as mj
@@ -19,6 +22,10 @@ TASKS: dict[str, tuple[str, ...]] = {
     "quadruped": ("walk", "run", "stand", "jump"),
 }
 
+#: The tasks of :func:`~sb3_latent.envs.register_task`, per domain: name -> its
+#: :class:`~sb3_latent.envs.custom.RegisteredTask` (they exist in the process that registered them).
+REGISTERED_TASKS: dict[str, dict[str, Any]] = {domain: {} for domain in TASKS}
+
 _NAMESPACE = "sb3_latent"
 _VERSION = "v0"
 
@@ -28,7 +35,7 @@ def env_id(domain: str, task: str) -> str:
     The Gymnasium id of a task, e.g. ``sb3_latent/walker-flip-v0``.
 
     :param domain: one of the keys of :data:`TASKS`
-    :param task: one of the tasks of that domain
+    :param task: one of the tasks of that domain, or a task registered with :func:`~sb3_latent.envs.register_task`
     :return: the registered id
     """
     _check_task(domain, task)
@@ -50,16 +57,29 @@ def parse_env_id(id: str) -> tuple[str, str]:
     prefix, suffix = f"{_NAMESPACE}/", f"-{_VERSION}"
     name = id[len(prefix) : -len(suffix)] if id.startswith(prefix) and id.endswith(suffix) else ""
     domain, _, task = name.partition("-")
-    if domain not in TASKS or task not in TASKS[domain]:
-        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids()}")
+    if domain not in TASKS or task not in task_names(domain):
+        registered = [env_id(d, t) for d, tasks in REGISTERED_TASKS.items() for t in tasks]
+        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids() + registered}{_REGISTER_HINT}")
     return domain, task
+
+
+def task_names(domain: str) -> tuple[str, ...]:
+    """The tasks of a domain: its built-in ones (:data:`TASKS`), then those registered in this process."""
+    return TASKS[domain] + tuple(REGISTERED_TASKS[domain])
+
+
+# A task registered in another process (a subprocess, a Ray worker) is unknown here.
+_REGISTER_HINT = (
+    " (a task of sb3_latent.envs.register_task exists only in a process that imported the module registering it: "
+    "pass that module to --gym-packages)"
+)
 
 
 def _check_task(domain: str, task: str) -> None:
     if domain not in TASKS:
         raise ValueError(f"Unknown domain {domain!r}, expected one of {tuple(TASKS)}")
-    if task not in TASKS[domain]:
-        raise ValueError(f"Unknown {domain} task {task!r}, expected one of {TASKS[domain]}")
+    if task not in task_names(domain):
+        raise ValueError(f"Unknown {domain} task {task!r}, expected one of {task_names(domain)}{_REGISTER_HINT}")
 
 
 class WalkerFlip(walker.PlanarWalker):
@@ -188,6 +208,26 @@ def _stock(loader, random) -> tuple[mujoco.Physics, control.Task, float]:
     return env.physics, env.task, env.control_timestep()
 
 
+def domain_physics(domain: str) -> tuple[mujoco.Physics, float]:
+    """
+    A domain's dm_control Physics and control timestep, as its stock suite tasks build them
+    (quadruped: the floor of the stock run task, 20 s at 5 m/s).
+
+    :param domain: one of the keys of :data:`TASKS`
+    :return: the physics and the seconds per env step
+    """
+    if domain == "pointmass_maze":
+        return pointmass.load_physics(), pointmass.CONTROL_TIMESTEP
+    if domain == "walker":
+        return walker.Physics.from_xml_string(*walker.get_model_and_assets()), 0.025
+    if domain == "cheetah":
+        physics = cheetah.Physics.from_xml_string(*cheetah.get_model_and_assets())
+        return physics, physics.timestep()
+    if domain == "quadruped":
+        return quadruped.Physics.from_xml_string(quadruped.make_model(floor_size=100), common.ASSETS), 0.02
+    raise ValueError(f"Unknown domain {domain!r}, expected one of {tuple(TASKS)}")
+
+
 def make_physics_env(
     domain: str,
     task: str,
@@ -195,39 +235,41 @@ def make_physics_env(
     **task_kwargs,
 ) -> TaskEnvironment:
     """
-    Build one of the 19 tasks as a dm_control environment.
+    Build one of the 19 tasks, or a registered one, as a dm_control environment.
 
     MuJoCo's solver warm start is disabled in every model, so that the next state is a
     function of ``physics.get_state()`` and the control alone: restoring a state then
     reproduces a trajectory to the bit.
 
     :param domain: one of the keys of :data:`TASKS`
-    :param task: one of the tasks of that domain
+    :param task: one of the tasks of that domain (:func:`task_names`)
     :param random: seed or generator of the start states
-    :param task_kwargs: pointmass only: ``reach_margin`` and ``start`` (see :class:`~sb3_latent.envs.pointmass.PointMassMaze`)
+    :param task_kwargs: pointmass only: ``reach_margin`` and ``start`` (see :class:`~sb3_latent.envs.pointmass.PointMassMaze`;
+        a registered pointmass task takes ``start`` only)
     :return: the environment
     """
     _check_task(domain, task)
     if task_kwargs and domain != "pointmass_maze":
         raise TypeError(f"{domain} tasks take no extra arguments, got {sorted(task_kwargs)}")
-    if domain == "pointmass_maze":
+    if task in REGISTERED_TASKS[domain]:
+        physics, task_obj, control_timestep = REGISTERED_TASKS[domain][task].make_task(random, **task_kwargs)
+    elif domain == "pointmass_maze":
         physics = pointmass.load_physics()
         task_obj = pointmass.PointMassMaze(task, random=random, **task_kwargs)
         control_timestep = pointmass.CONTROL_TIMESTEP
     elif domain == "walker":
         if task == "flip":
-            physics = walker.Physics.from_xml_string(*walker.get_model_and_assets())
-            task_obj, control_timestep = WalkerFlip(random=random), 0.025
+            physics, control_timestep = domain_physics(domain)
+            task_obj = WalkerFlip(random=random)
         else:
             physics, task_obj, control_timestep = _stock(getattr(walker, task), random)
     elif domain == "cheetah":
         if task == "run":
             physics, task_obj, control_timestep = _stock(cheetah.run, random)
         else:
-            physics = cheetah.Physics.from_xml_string(*cheetah.get_model_and_assets())
+            physics, control_timestep = domain_physics(domain)
             speed = 10.0 if task.startswith("run") else 2.0
             task_obj = CheetahSpeed(speed, backward=task.endswith("backward"), random=random)
-            control_timestep = physics.timestep()
     else:
         if task in ("walk", "run"):
             physics, task_obj, control_timestep = _stock(getattr(quadruped, task), random)

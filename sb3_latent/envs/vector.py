@@ -8,6 +8,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from sb3_latent.envs import pointmass
 from sb3_latent.envs.dmc_env import flatten_observation
 from sb3_latent.envs.suite import EPISODE_STEPS, check_state, make_physics_env
 
@@ -18,9 +19,9 @@ class DMCVectorEnv(VectorEnv):
     (``gymnasium.make_vec(id, num_envs=n)``).
 
     Each copy gives exactly the observations and rewards of the single env
-    (:class:`~sb3_latent.envs.dmc_env.DMCTaskEnv`) from the same state and actions. Pointmass
-    copies are stepped with ``mujoco.mj_step`` and scored in one numpy call; the other
-    domains step their dm_control Physics objects directly and call the task reward.
+    (:class:`~sb3_latent.envs.dmc_env.DMCTaskEnv`) from the same state and actions. The copies
+    of a built-in pointmass task are stepped with ``mujoco.mj_step`` and scored in one numpy call;
+    the other tasks step their dm_control Physics objects directly and call the task reward.
 
     Autoreset follows Gymnasium's ``NEXT_STEP`` mode: the step after a copy's episode ends
     resets that copy, returning its first observation with reward 0 and no termination or
@@ -32,7 +33,7 @@ class DMCVectorEnv(VectorEnv):
 
     :param num_envs: number of copies
     :param domain: one of the keys of :data:`~sb3_latent.envs.TASKS`
-    :param task: one of the tasks of that domain
+    :param task: one of the tasks of that domain, or a registered one
     :param max_episode_steps: steps before truncation
     :param task_kwargs: pointmass only: ``reach_margin`` and ``start``
     """
@@ -63,7 +64,8 @@ class DMCVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._step_count = np.zeros(num_envs, dtype=np.int64)
         self._needs_reset = np.ones(num_envs, dtype=bool)
-        if domain == "pointmass_maze":
+        self._batched_pointmass = isinstance(self.envs[0].task, pointmass.PointMassMaze)
+        if self._batched_pointmass:
             # Raw MuJoCo handles and array views, fetched once: property lookups cost more than mj_step here.
             self._mj = [(env.physics.model.ptr, env.physics.data.ptr) for env in self.envs]
             self._qpos = [data.qpos for _, data in self._mj]
@@ -123,7 +125,7 @@ class DMCVectorEnv(VectorEnv):
         if actions.shape != self.action_space.shape:
             raise ValueError(f"Expected actions of shape {self.action_space.shape}, got shape {actions.shape}")
         restarting = self._needs_reset.copy()
-        if self.domain == "pointmass_maze":
+        if self._batched_pointmass:
             obs, rewards = self._step_pointmass(actions, restarting)
         else:
             obs, rewards = self._step_physics(actions, restarting)
