@@ -3,6 +3,7 @@
     python benchmarks/adaptation.py --preset cpu --algos lola,rela,td3_init,td3_warm_start
     python benchmarks/adaptation.py --preset cpu --ray                   # local Ray
     python benchmarks/adaptation.py --preset cpu --ray --address auto    # an existing cluster
+    python benchmarks/adaptation.py --gym-packages my_rewards --tasks my_task   # tasks of register_task
 
 For each (BFM, task, algorithm, seed): evaluate the zero-shot policy, adapt for ``episodes``
 episodes of env interaction (1000 env steps each; LoLA's lookahead rollouts count), and
@@ -13,7 +14,9 @@ the grid restarts. The aggregate (rliable IQM with 95% bootstrap intervals over 
 seeds), a markdown table and the plots land next to the CSV.
 
 Algorithms are built from ``zoo_hyperparams/<algo>.yml`` (the env's entry, else
-``default``), the same files as ``python -m sb3_latent.train``.
+``default``), the same files as ``python -m sb3_latent.train``. ``--gym-packages`` names modules that
+register tasks (:func:`sb3_latent.envs.register_task`), imported by the driver and by every run, as
+rl-zoo3's flag of that name.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import importlib
 import math
 import platform
 import re
@@ -177,11 +181,16 @@ def final_latent(model, env) -> np.ndarray | None:
     return np.asarray(model.z).reshape(-1)
 
 
-def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
+def run_one(spec: RunSpec, gym_packages: tuple[str, ...] = ()) -> tuple[list[dict[str, Any]], np.ndarray | None]:
     """Adapt and evaluate one (BFM, task, algorithm, seed): one row per evaluation point, and
-    the final latent (for the trajectory plot) where the algorithm has one."""
+    the final latent (for the trajectory plot) where the algorithm has one.
+
+    :param gym_packages: modules to import first (those registering the task, in a Ray worker)
+    """
     import torch
 
+    for module in gym_packages:
+        importlib.import_module(module)
     torch.set_num_threads(1)
     torch.set_float32_matmul_precision(spec.matmul_precision)
     start = time.time()
@@ -242,22 +251,25 @@ def append_rows(csv_path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
-def run_grid(specs: list[RunSpec], csv_path: Path, use_ray: bool = False, address: str | None = None) -> None:
+def run_grid(
+    specs: list[RunSpec], csv_path: Path, use_ray: bool = False, address: str | None = None, gym_packages: tuple[str, ...] = ()
+) -> None:
     """Run the unfinished specs, sequentially or as one Ray task each; rows are written to the
-    CSV as each run finishes, so a killed grid only redoes the runs in flight."""
+    CSV as each run finishes, so a killed grid only redoes the runs in flight. Each run imports
+    ``gym_packages`` first."""
     from tqdm import tqdm
 
     todo = [s for s in specs if s not in finished_runs(csv_path, specs)]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {csv_path}; running {len(todo)}")
     if not use_ray:
         for spec in tqdm(todo, desc="adaptation runs"):
-            save_result(csv_path, spec, run_one(spec))
+            save_result(csv_path, spec, run_one(spec, gym_packages))
         return
     import ray
 
     ray.init(address=address, ignore_reinit_error=True, include_dashboard=False)
     remote_run = ray.remote(num_cpus=1)(run_one)
-    pending = {remote_run.remote(spec): spec for spec in todo}
+    pending = {remote_run.remote(spec, gym_packages): spec for spec in todo}
     with tqdm(total=len(todo), desc="adaptation runs (ray)") as bar:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
@@ -550,7 +562,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/adaptation_cpu"))
     parser.add_argument("--ray", action="store_true", help="one Ray task per run")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start Ray locally)")
+    parser.add_argument(
+        "--gym-packages", nargs="+", default=[], metavar="MODULE",
+        help="modules registering tasks (sb3_latent.envs.register_task), imported here and by every run",
+    )
     args = parser.parse_args(argv)
+    for module in args.gym_packages:
+        importlib.import_module(module)
     for flag in ("episodes", "eval_every", "eval_episodes", "seeds"):
         value = getattr(args, flag)
         if value is None:
@@ -561,7 +579,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--episodes {args.episodes} is not a multiple of --eval-every {args.eval_every}: the last evaluation would come before the budget ends")
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
-    run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address)
+    run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address, gym_packages=tuple(args.gym_packages))
     print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
 
 

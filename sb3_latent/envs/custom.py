@@ -68,12 +68,14 @@ class RegisteredTask:
             value = self.reward(physics, action)
         except Exception as error:
             raise RuntimeError(f"{self.id}: its reward raised {type(error).__name__} at {where}: {error}") from error
+        # One number, also as an array of one element (what ``physics.named.data.qpos["rootz"]`` gives).
         array = np.asarray(value) if isinstance(value, (numbers.Number, np.generic, np.ndarray)) else None
-        if array is None or array.shape != () or array.dtype.kind not in "biuf":
+        if array is None or array.size != 1 or array.dtype.kind not in "biuf":
             raise TypeError(f"{self.id}: its reward returned {value!r} ({type(value).__name__}) at {where}, expected a real number")
-        if not math.isfinite(array):
-            raise ValueError(f"{self.id}: its reward returned {float(array)} at {where}, expected a finite number")
-        return float(array)
+        number = float(array.reshape(()))
+        if not math.isfinite(number):
+            raise ValueError(f"{self.id}: its reward returned {number} at {where}, expected a finite number")
+        return number
 
     def relabel(self, physics: mujoco.Physics, physics_states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """
@@ -204,7 +206,7 @@ def register_task(domain: str, name: str, reward: Reward, batched_reward: Batche
     the rewards of the env. ``batched_reward(physics_states, actions)``, where given, is used for
     relabelling instead; it must agree with ``reward`` (checked on the first rows of each batch).
 
-    A reward that raises, returns anything but a real number, or a non-finite one, stops the env
+    A reward that raises, returns anything but a real number (or an array of one), or a non-finite one, stops the env
     with an error naming the task and the step (or the relabelled row). Registering a name again
     replaces its reward. The task exists in this process only: a subprocess or a Ray worker
     imports the registering module too (``--gym-packages``).
@@ -283,7 +285,8 @@ def combine(
     batched = [batch for _, batch in parts]
 
     def combined(physics: mujoco.Physics, action: np.ndarray) -> float:
-        values = np.array([reward(physics, action) for reward in rewards], dtype=np.float64)
+        # A registered task's reward may give an array of one number.
+        values = np.array([np.asarray(reward(physics, action), dtype=np.float64).reshape(()) for reward in rewards])
         return float(weights @ values) if mode == "sum" else float(np.prod(values**weights))
 
     def combined_batched(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
