@@ -292,3 +292,15 @@ def test_the_ray_grid_workers_import_the_user_module(user_module, tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 3 and all("cli_gap" in row for row in rows[1:])
+
+
+@pytest.mark.parametrize("domain", DOMAINS)
+def test_the_example_rewards_of_the_benchmark_score_as_the_env_does(domain, monkeypatch):
+    import importlib
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    examples = importlib.import_module("custom_rewards")
+    id = env_id(domain, examples.TASKS[domain][0])
+    _, states, rewards, actions = trajectory(id, 30, **({"start": "uniform"} if domain == "pointmass_maze" else {}))
+    np.testing.assert_allclose(relabel(id, states, actions), rewards, rtol=0, atol=1e-12)
+    assert np.isfinite(rewards).all() and (rewards >= 0).all() and (rewards <= 1).all()
