@@ -54,7 +54,9 @@ def walker_walk_backward(physics, action: np.ndarray) -> float:
     standing = tolerance(physics.torso_height(), bounds=(1.2, float("inf")), margin=0.6)
     upright = (1 + physics.torso_upright()) / 2
     stand = (3 * standing + upright) / 4
-    move = tolerance(-physics.horizontal_velocity(), bounds=(1, float("inf")), margin=0.5, value_at_margin=0.5, sigmoid="linear")
+    move = tolerance(
+        -physics.horizontal_velocity(), bounds=(1, float("inf")), margin=0.5, value_at_margin=0.5, sigmoid="linear"
+    )
     return stand * (5 * move + 1) / 6
 
 
@@ -79,7 +81,9 @@ TASKS = {
     "cheetah": ("speed_5", "run forward at 5 m/s (1 at 5, 0 at 0 and 10)"),
     "quadruped": ("turn_in_place", "upright, yaw rate >= 1 rad/s, torso speed <= 0.2 m/s"),
 }
-register_task("pointmass_maze", "reach_left_gap", pointmass_left_gap, lambda states, actions: gap_reward(states[:, :2], actions))
+register_task(
+    "pointmass_maze", "reach_left_gap", pointmass_left_gap, lambda states, actions: gap_reward(states[:, :2], actions)
+)
 register_task("walker", "walk_backward", walker_walk_backward)
 register_task("cheetah", "speed_5", cheetah_speed_5)
 register_task("quadruped", "turn_in_place", quadruped_turn_in_place)
@@ -99,15 +103,15 @@ def write_report(csv_path: Path, report: Path, command: str, eval_episodes: int)
     lines = [
         "# Custom rewards: zero-shot vs LoLA",
         "",
-        f"Command (the last one to write this report; `{csv_path.relative_to(report.parent)}` holds the runs of every command): "
-        f"`{command}`  ",
+        f"Command (the last one to write this report; `{csv_path.relative_to(report.parent)}` holds the runs of every "
+        f"command): `{command}`  ",
         f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; one torch thread per run.",
         "",
         "Rewards that are not among the 19 built-in tasks, written as Python functions of the physics and registered with "
         "`sb3_latent.envs.register_task` (`benchmarks/custom_rewards.py`). Per task, the shipped FB model of its domain; the "
-        "return (max 1000) of the zero-shot latent and of LoLA's latent after the given episodes of interaction (1000 env steps "
-        f"each, lookahead rollouts included; `zoo_hyperparams/lola.yml`'s `default`), each over {eval_episodes} evaluation "
-        "episodes; mean over seeds, min-max in brackets.",
+        "return (max 1000) of the zero-shot latent and of LoLA's latent after the given episodes of interaction "
+        "(1000 env steps each, lookahead rollouts included; `zoo_hyperparams/lola.yml`'s `default`), "
+        f"each over {eval_episodes} evaluation episodes; mean over seeds, min-max in brackets.",
         "",
         "| domain | task | asks for | model | seeds | zero-shot | episodes | LoLA | change |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -121,14 +125,17 @@ def write_report(csv_path: Path, report: Path, command: str, eval_episodes: int)
         final = np.array([r["return_mean"] for r in cell if r["episodes"] == last])
         change = f"{100 * (final.mean() - zero.mean()) / zero.mean():+.0f}%" if zero.mean() >= 1 else "n/a"
         lines.append(
-            f"| {domain} | {name} | {asks} | {cell[0]['bfm']} | {len(final)} | {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
+            f"| {domain} | {name} | {asks} | {cell[0]['bfm']} | {len(final)} "
+            f"| {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
             f"| {last} | {final.mean():.1f} [{final.min():.1f}-{final.max():.1f}] | {change} |"
         )
     report.write_text("\n".join(lines) + "\n")
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     shipped = [domain for domain in TASKS if (PRETRAINED_DIR / shipped_model(domain) / "config.json").is_file()]
     parser.add_argument("--domains", nargs="+", choices=list(TASKS), default=shipped,
                         help=f"domains to run (default: those with a shipped <domain>_fb: {', '.join(shipped)})")
@@ -139,7 +146,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     missing = [domain for domain in args.domains if domain not in shipped]
     if missing:
-        parser.error(f"--domains {' '.join(missing)}: no shipped model {', '.join(map(shipped_model, missing))} in {PRETRAINED_DIR}")
+        models = ", ".join(map(shipped_model, missing))
+        parser.error(f"--domains {' '.join(missing)}: no shipped model {models} in {PRETRAINED_DIR}")
     specs = [
         RunSpec(bfm=shipped_model(domain), task=env_id(domain, TASKS[domain][0]), algo="lola", seed=seed,
                 episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes)
