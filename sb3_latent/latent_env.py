@@ -78,6 +78,8 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"action_noise must be a number >= 0, got {action_noise!r}")
         if not isinstance(task_env, (gym.Env, str)):
             raise TypeError(f"task_env must be a task env or its id, got {type(task_env).__name__}")
+        if isinstance(task_env, str) and task_env not in gym.registry:
+            parse_env_id(task_env)  # names the known tasks, and how a registered task reaches this process
         self.task_env = gym.make(task_env) if isinstance(task_env, str) else task_env
         self.task_id = _task_env_id(self.task_env)
         domain, _ = parse_env_id(self.task_id)

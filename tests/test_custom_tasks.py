@@ -47,7 +47,8 @@ def cheetah_speed_5(physics, action):
 def quadruped_turn(physics, action):
     yaw_rate = physics.named.data.sensordata["imu_gyro"][2]
     upright = (1 + physics.torso_upright()) / 2
-    return upright * tolerance(yaw_rate, bounds=(1, float("inf")), margin=1, value_at_margin=0, sigmoid="linear") + 0.1 * upright
+    turn = tolerance(yaw_rate, bounds=(1, float("inf")), margin=1, value_at_margin=0, sigmoid="linear")
+    return upright * turn + 0.1 * upright
 
 
 REWARDS = {"pointmass_maze": pointmass_gap, "walker": walker_backward, "cheetah": cheetah_speed_5, "quadruped": quadruped_turn}
@@ -283,12 +284,36 @@ def test_the_zoo_cli_imports_the_user_module(user_module, tmp_path):
     assert (tmp_path / "logs" / "lola" / f"{latent.replace('/', '-')}_1" / f"{latent.replace('/', '-')}.zip").is_file()
 
 
+def test_a_grid_run_imports_the_user_module_first(tmp_path, monkeypatch):
+    """What a Ray worker of benchmarks/adaptation.py runs: the task exists only once the module is imported."""
+    (tmp_path / "my_grid_rewards.py").write_text(textwrap.dedent(USER_MODULE.replace("cli_gap", "grid_gap")))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    import adaptation
+
+    class Built(Exception):
+        pass
+
+    def build_model(spec):
+        BFMLatentEnv(spec.task, bfm=small_fb("pointmass_maze"))
+        raise Built  # the run itself is the Ray test's
+
+    monkeypatch.setattr(adaptation, "build_model", build_model)
+    spec = adaptation.RunSpec(bfm="unused", task="sb3_latent/pointmass_maze-grid_gap-v0", algo="lola", seed=0,
+                              episodes=1, eval_every=1, eval_episodes=2)
+    with pytest.raises(ValueError, match="grid_gap"):
+        adaptation.run_one(spec)
+    with pytest.raises(Built):
+        adaptation.run_one(spec, gym_packages=("my_grid_rewards",))
+
+
+@pytest.mark.slow
 def test_the_ray_grid_workers_import_the_user_module(user_module, tmp_path):
     """The driver's import alone would not register the task in the Ray workers."""
     out = tmp_path / "grid"
-    result = run(str(ROOT / "benchmarks" / "adaptation.py"), "--gym-packages", "my_rewards", "--bfm", str(tmp_path / "bfm"),
-                 "--algos", "lola", "--tasks", "cli_gap", "--seeds", "1", "--episodes", "1", "--eval-every", "1",
-                 "--eval-episodes", "2", "--set", "lookahead_horizon=10", "--out", str(out), "--ray", cwd=tmp_path, env=user_module)
+    grid = ["--gym-packages", "my_rewards", "--bfm", str(tmp_path / "bfm"), "--algos", "lola", "--tasks", "cli_gap",
+            "--seeds", "1", "--episodes", "1", "--eval-every", "1", "--eval-episodes", "2", "--set", "lookahead_horizon=10"]
+    result = run(str(ROOT / "benchmarks" / "adaptation.py"), *grid, "--out", str(out), "--ray", cwd=tmp_path, env=user_module)
     assert result.returncode == 0, result.stderr[-3000:]
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 3 and all("cli_gap" in row for row in rows[1:])

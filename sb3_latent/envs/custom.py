@@ -71,7 +71,9 @@ class RegisteredTask:
         # One number, also as an array of one element (what ``physics.named.data.qpos["rootz"]`` gives).
         array = np.asarray(value) if isinstance(value, (numbers.Number, np.generic, np.ndarray)) else None
         if array is None or array.size != 1 or array.dtype.kind not in "biuf":
-            raise TypeError(f"{self.id}: its reward returned {value!r} ({type(value).__name__}) at {where}, expected a real number")
+            raise TypeError(
+                f"{self.id}: its reward returned {value!r} ({type(value).__name__}) at {where}, expected a real number"
+            )
         number = float(array.reshape(()))
         if not math.isfinite(number):
             raise ValueError(f"{self.id}: its reward returned {number} at {where}, expected a finite number")
@@ -276,7 +278,9 @@ def combine(
         raise ValueError(f"combine {domain}-{name}: tasks must be a non-empty list of task names, got {tasks!r}")
     unknown = [task for task in tasks if task not in task_names(domain)]
     if unknown:
-        raise ValueError(f"combine {domain}-{name}: {unknown} are not tasks of {domain}, expected some of {task_names(domain)}")
+        raise ValueError(
+            f"combine {domain}-{name}: {unknown} are not tasks of {domain}, expected some of {task_names(domain)}"
+        )
     weights = np.ones(len(tasks)) if weights is None else np.asarray(weights, dtype=np.float64)
     if weights.shape != (len(tasks),) or not np.isfinite(weights).all():
         raise ValueError(f"combine {domain}-{name}: expected {len(tasks)} finite weights (one per task), got {weights!r}")
