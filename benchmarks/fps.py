@@ -6,6 +6,7 @@ Usage::
     python benchmarks/fps.py [--env sb3_latent/pointmass_maze-reach_top_left-v0] [--bfm CHECKPOINT]
                              [--steps lola=60000 rela=1500 ...] [--threads 1] [--windows 3]
                              [--out benchmarks/results/fps.md]
+    python benchmarks/fps.py --domains walker cheetah quadruped pointmass_maze [--out benchmarks/results/fps_domains.md]
 
 The BFM is ``--bfm``, else the shipped ``sb3_latent/pretrained/pointmass_maze_fb/`` if present,
 else an untrained ``FBModel(4, 2, FBConfig())`` (the cpu preset) with an inference buffer from
@@ -14,6 +15,10 @@ of env steps after a short untimed warm-up (the first LoLA update, the first ReL
 so the rates are steady-state ones. The steps of a row are timed in ``--windows`` consecutive
 windows and the row reports the median window's rate: on a shared machine one slow spell of
 another process then moves a row less. Targets are those of issue 4.
+
+With ``--domains``, only LoLA and raw single-env stepping are timed, on the first task of each
+domain with its shipped model (an untrained cpu-preset FB of the domain's sizes where none is
+shipped), and each LoLA row is divided by the raw row of the same task measured just before it.
 """
 
 from __future__ import annotations
@@ -83,7 +88,8 @@ def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
     bfm = FBModel(env.observation_space.shape[0], env.action_space.shape[0], FBConfig(), domain=parse_env_id(env_id)[0], preset="cpu")
     bfm.set_inference_buffer(hold_buffer(env_id))
     bfm.eval().requires_grad_(False)  # as a loaded checkpoint is
-    return bfm, "untrained `FBModel(4, 2, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer"
+    sizes = f"{env.observation_space.shape[0]}, {env.action_space.shape[0]}"
+    return bfm, f"untrained `FBModel({sizes}, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer"
 
 
 def median_rate(run_window: Callable[[int], int], steps: int, windows: int) -> tuple[float, int]:
@@ -170,6 +176,26 @@ def parse_steps(items: list[str]) -> dict[str, int]:
     return steps
 
 
+def domain_rows(domains: list[str], steps: dict[str, int], windows: int) -> tuple[list[str], list[tuple[str, str, float, float]]]:
+    """Raw single-env stepping and LoLA (defaults) on the first task of each domain, side by side.
+
+    :return: the BFM line of each domain, and ``(domain, task id, raw rate, LoLA rate)`` rows
+    """
+    from sb3_latent.envs import TASKS, env_id
+
+    lines, rows = [], []
+    for domain in domains:
+        task_id = env_id(domain, TASKS[domain][0])
+        bfm, bfm_line = resolve_bfm(None, task_id)
+        raw, _ = raw_single(task_id, steps["raw"], WARMUP_STEPS["raw"], windows)
+        lola = LoLA("BFMPolicy", BFMLatentEnv(task_id, bfm), seed=0)
+        lola_rate, _ = timed_learn(lola, steps["lola"], WARMUP_STEPS["lola"], windows)
+        print(f"{task_id}: raw {raw:,.0f}, LoLA {lola_rate:,.0f} env steps/s ({lola_rate / raw:.2f}x)", flush=True)
+        lines.append(f"- {domain}: {bfm_line}")
+        rows.append((domain, task_id, raw, lola_rate))
+    return lines, rows
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=DEFAULT_ENV, help="task id")
@@ -177,12 +203,15 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--steps", nargs="*", default=[], metavar="KEY=N", help=f"env steps per row, defaults {DEFAULT_STEPS}")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--windows", type=int, default=3, help="timed windows per row (the row reports the median)")
-    parser.add_argument("--out", default="benchmarks/results/fps.md", help="markdown file to write")
+    parser.add_argument("--domains", nargs="+", default=None, help="time only LoLA against raw stepping, per domain")
+    parser.add_argument("--out", default=None, help="markdown file to write (default benchmarks/results/fps.md, fps_domains.md with --domains)")
     args = parser.parse_args(argv)
     if args.windows < 1:
         raise SystemExit(f"--windows must be at least 1, got {args.windows}")
     torch.set_num_threads(args.threads)
     steps = parse_steps(args.steps)
+    if args.domains is not None:
+        return write_domain_table(args, steps)
     bfm, bfm_line = resolve_bfm(args.bfm, args.env)
 
     rows: list[tuple[str, int, float, str]] = []
@@ -264,7 +293,38 @@ def main(argv: list[str] | None = None) -> str:
         "",
     ]
     text = "\n".join(lines)
-    out = Path(args.out)
+    out = Path(args.out or "benchmarks/results/fps.md")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print("\n" + text)
+    print(f"written to {out}")
+    return text
+
+
+def write_domain_table(args: argparse.Namespace, steps: dict[str, int]) -> str:
+    """Run :func:`domain_rows` for ``args.domains`` and write its table."""
+    from sb3_latent.envs import TASKS
+
+    unknown = [domain for domain in args.domains if domain not in TASKS]
+    if unknown:
+        raise SystemExit(f"--domains: unknown {unknown}; expected some of {sorted(TASKS)}")
+    bfm_lines, rows = domain_rows(args.domains, steps, args.windows)
+    lines = [
+        "# LoLA env steps per second on each domain, next to raw single-env stepping",
+        "",
+        f"- command: `{' '.join(shlex.quote(a) for a in [sys.executable.rsplit('/', 1)[-1], *sys.argv])}`",
+        f"- machine: {machine()}",
+        f"- date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}",
+        f"- steps timed per row: raw {steps['raw']:,}, LoLA {steps['lola']:,} (median of {args.windows} windows)",
+        *bfm_lines,
+        "",
+        f"| task | raw single env (steps/s) | LoLA (steps/s) | LoLA / raw (target >= {LOLA_RAW_RATIO_TARGET}x) |",
+        "|---|---:|---:|---:|",
+        *(f"| `{task_id}` | {raw:,.0f} | {lola:,.0f} | **{lola / raw:.2f}x** |" for _, task_id, raw, lola in rows),
+        "",
+    ]
+    text = "\n".join(lines)
+    out = Path(args.out or "benchmarks/results/fps_domains.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
     print("\n" + text)

@@ -60,6 +60,16 @@ def test_train_resume_and_export(dataset, tmp_path):
 
     shipped = export_model(out / "checkpoint", tmp_path / "frozen")
     assert sorted(p.name for p in shipped.iterdir()) == ["config.json", "inference_buffer.safetensors", "model.safetensors"]
+    # A smaller inference buffer: rows of the checkpoint's, the weights and the whitening unchanged.
+    full, small = load_bfm(out / "checkpoint"), load_bfm(export_model(out / "checkpoint", tmp_path / "small", inference_buffer_size=100))
+    assert len(small.inference_buffer) == 100
+    rows = {row.tobytes() for row in full.inference_buffer.next_physics}
+    assert all(row.tobytes() in rows for row in small.inference_buffer.next_physics)
+    for key, value in full.state_dict().items():
+        assert torch.equal(value, small.state_dict()[key]), key
+    with pytest.raises(ValueError, match="inference_buffer_size"):
+        export_model(out / "checkpoint", tmp_path / "none", inference_buffer_size=0)
+    assert not (tmp_path / "none").exists()
 
 
 def test_bad_arguments_are_named(dataset, tmp_path):

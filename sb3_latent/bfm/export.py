@@ -10,9 +10,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="a checkpoint folder, e.g. runs/fb/checkpoint")
     parser.add_argument("out", help="where to write the frozen model, e.g. sb3_latent/pretrained/pointmass_maze_fb")
+    parser.add_argument(
+        "--inference-buffer-size", type=int, default=None, metavar="N", help="keep N inference-buffer rows (uniform, seed 0) for a smaller folder"
+    )
     args = parser.parse_args(argv)
     try:
-        print(f"exported to {export_model(args.checkpoint, args.out)}")
+        print(f"exported to {export_model(args.checkpoint, args.out, args.inference_buffer_size)}")
     except ValueError as error:  # CheckpointError included: a clear message, no traceback
         raise SystemExit(str(error)) from error
 

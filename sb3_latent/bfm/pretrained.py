@@ -46,10 +46,25 @@ def default_pretrained_name(domain: str) -> str:
     return DEFAULT_PRETRAINED[domain]
 
 
-def export_model(checkpoint: str | Path, out: str | Path) -> Path:
+def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size: int | None = None) -> Path:
     """Copy a training checkpoint as a frozen model: the validated model and its inference
-    buffer, without the trainer's state (targets, optimisers) that only resuming needs."""
+    buffer, without the trainer's state (targets, optimisers) that only resuming needs.
+
+    :param checkpoint: a training checkpoint folder (``RUN/checkpoint``)
+    :param out: the folder to write
+    :param inference_buffer_size: keep only this many inference-buffer rows, drawn uniformly
+        (seed 0), to make a smaller folder; the model's weights and its other buffers (e.g. FB's
+        whitening, estimated on the checkpoint's full inference buffer) are kept as they are
+    :return: ``out``
+    """
     if Path(out).resolve() == Path(checkpoint).resolve():
         raise ValueError(f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder")
-    load_bfm(checkpoint).save(out)
+    if inference_buffer_size is not None and inference_buffer_size < 1:
+        raise ValueError(f"inference_buffer_size must be at least 1, got {inference_buffer_size}")
+    model = load_bfm(checkpoint)
+    if inference_buffer_size is not None:
+        if model.inference_buffer is None:
+            raise ValueError(f"{checkpoint}: has no inference buffer to subsample")
+        model.set_inference_buffer(model.inference_buffer.subsample(inference_buffer_size, seed=0))
+    model.save(out)
     return Path(out)
