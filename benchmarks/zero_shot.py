@@ -1,12 +1,16 @@
-"""Zero-shot quality of a BFM on its domain's tasks, next to a random policy and random latents.
+"""Zero-shot quality of BFMs on their domains' tasks, next to random policies and published numbers.
 
-    python benchmarks/zero_shot.py --model pointmass_maze_fb --episodes 50 \\
-        --curve runs/fb_pointmass_g0995/zero_shot.csv --out benchmarks/results/zero_shot.md
+    python benchmarks/zero_shot.py --model pointmass_maze_fb walker_fb cheetah_fb quadruped_fb --episodes 50 \
+        --curve walker=benchmarks/results/pretraining/walker_fb/zero_shot.csv --out benchmarks/results/zero_shot.md
 
-For each task: mean and std of the episode return of pi_{z_r} (deterministic), of uniformly
-random actions, and of pi_z for a random z per episode (the "no-I" start). ``--curve`` adds
-the learning curve (zero-shot return vs updates) that the pretraining CLI logged, as a table
-and a PNG next to the markdown file.
+For each task of each model's domain: mean and std of the episode return of pi_{z_r}
+(deterministic), of uniformly random actions, and of pi_z for a random z per episode (the
+"no-I" start), and the published FB return of ``../shared/ANCHORS.md`` (Touati et al. 2023 for
+the locomotion domains, Agarwal et al. 2024 for the maze: paper-size networks, 1M updates or more
+on 5-10M RND transitions) as a reference. "above random" says whether the zero-shot mean exceeds
+both random baselines' mean plus their std. ``--curve DOMAIN=CSV`` adds the learning curve
+(zero-shot return vs updates) that the pretraining CLI logged, as a table and a PNG next to the
+markdown file.
 """
 
 from __future__ import annotations
@@ -26,6 +30,17 @@ from sb3_latent.bfm import evaluate_latents, infer_task_z, load_bfm
 from sb3_latent.bfm.zero_shot import episode_returns
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.envs import TASKS, env_id
+
+
+#: FB zero-shot returns published on ExoRL RND data (``../shared/ANCHORS.md``): Touati et al. 2023 (T),
+#: App. H.2, for the locomotion domains; Agarwal et al. 2024 (P), Table 1, for the maze's reach tasks.
+PUBLISHED_FB = {
+    ("walker", "stand"): 890, ("walker", "walk"): 760, ("walker", "run"): 388, ("walker", "flip"): 578,
+    ("cheetah", "run"): 247, ("cheetah", "run_backward"): 185, ("cheetah", "walk"): 827, ("cheetah", "walk_backward"): 793,
+    ("quadruped", "stand"): 815, ("quadruped", "walk"): 528, ("quadruped", "run"): 429, ("quadruped", "jump"): 651,
+    ("pointmass_maze", "reach_top_left"): 898, ("pointmass_maze", "reach_top_right"): 275,
+    ("pointmass_maze", "reach_bottom_left"): 517, ("pointmass_maze", "reach_bottom_right"): 19,
+}
 
 
 def random_policy_returns(task_id: str, episodes: int, seed: int) -> np.ndarray:
@@ -64,45 +79,84 @@ def curve_table(curve_csv: Path, png: Path) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", default="pointmass_maze_fb", help="a shipped model name or a checkpoint folder")
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--curve", type=Path, default=None, help="zero_shot.csv of the pretraining run")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
-    args = parser.parse_args()
-    torch.set_num_threads(1)
+def parse_curves(items: list[str]) -> dict[str, Path]:
+    """``["walker=path.csv", ...]`` -> ``{"walker": Path("path.csv")}``."""
+    curves = {}
+    for item in items:
+        domain, sep, path = item.partition("=")
+        if not sep or domain not in TASKS:
+            raise SystemExit(f"--curve expects DOMAIN=CSV with DOMAIN in {sorted(TASKS)}, got {item!r}")
+        if not Path(path).is_file():
+            raise SystemExit(f"--curve {item}: no such file {path}")
+        curves[domain] = Path(path)
+    return curves
 
-    path = PRETRAINED_DIR / args.model if (PRETRAINED_DIR / args.model).is_dir() else Path(args.model)
+
+def evaluate_model(name: str, episodes: int, seed: int) -> tuple[str, list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]]:
+    """The domain of model ``name`` and, per task, its zero-shot, random-latent and random-action returns."""
+    path = PRETRAINED_DIR / name if (PRETRAINED_DIR / name).is_dir() else Path(name)
     bfm = load_bfm(path)
     rows = []
     for task in TASKS[bfm.domain]:
         task_id = env_id(bfm.domain, task)
-        zero_shot = evaluate_latents(bfm, task_id, infer_task_z(bfm, task_id), args.episodes, seed=args.seed)
-        generator = torch.Generator().manual_seed(args.seed)
-        random_z = evaluate_latents(bfm, task_id, bfm.sample_z(args.episodes, generator=generator), args.episodes, seed=args.seed)
-        random_actions = random_policy_returns(task_id, args.episodes, args.seed)
+        zero_shot = evaluate_latents(bfm, task_id, infer_task_z(bfm, task_id), episodes, seed=seed)
+        generator = torch.Generator().manual_seed(seed)
+        random_z = evaluate_latents(bfm, task_id, bfm.sample_z(episodes, generator=generator), episodes, seed=seed)
+        random_actions = random_policy_returns(task_id, episodes, seed)
         rows.append((task, zero_shot, random_z, random_actions))
-        print(f"{task}: zero-shot {zero_shot.mean():.1f}, random z {random_z.mean():.1f}, random actions {random_actions.mean():.1f}", flush=True)
+        print(f"{name} {task}: zero-shot {zero_shot.mean():.1f}, random z {random_z.mean():.1f}, "
+              f"random actions {random_actions.mean():.1f}", flush=True)
+    return bfm.domain, rows
+
+
+def above_random(zero_shot: np.ndarray, *baselines: np.ndarray) -> bool:
+    """Whether the zero-shot mean exceeds every baseline's mean plus its std."""
+    return all(zero_shot.mean() > baseline.mean() + baseline.std() for baseline in baselines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", nargs="+", default=["pointmass_maze_fb"], help="shipped model names or checkpoint folders")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--curve", nargs="*", default=[], metavar="DOMAIN=CSV", help="zero_shot.csv of a pretraining run, per domain")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
+    args = parser.parse_args()
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
+    curves = parse_curves(args.curve)
+    torch.set_num_threads(1)
 
     def cell(x: np.ndarray) -> str:
         return f"{x.mean():.1f} ± {x.std():.1f}"
 
     lines = [
-        f"# Zero-shot returns of `{args.model}`",
+        "# Zero-shot returns of the shipped models",
         "",
         f"Command: `python {' '.join(sys.argv)}`  ",
         f"Machine: {platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}. "
-        f"Mean ± std over {args.episodes} episodes of 1000 steps (max return 1000), env seeds {args.seed}..{args.seed + args.episodes - 1}.",
+        f"Mean ± std over {args.episodes} episodes of 1000 steps (max return 1000), env seeds {args.seed}..{args.seed + args.episodes - 1}. "
+        "Published FB: paper-size networks trained for 1M+ updates on 5-10M RND transitions (`../shared/ANCHORS.md`), a reference, "
+        "not a like-for-like comparison.",
         "",
-        "| task | zero-shot pi_{z_r} | random z (no-I) | random actions |",
-        "|---|---|---|---|",
+        "| model | task | zero-shot pi_{z_r} | random z (no-I) | random actions | above random (mean > mean + std of both) "
+        "| published FB | share of published |",
+        "|---|---|---|---|---|---|---:|---:|",
     ]
-    lines += [f"| {task} | {cell(zs)} | {cell(rz)} | {cell(ra)} |" for task, zs, rz, ra in rows]
-    if args.curve is not None:
-        png = args.out.with_name(args.out.stem + "_curve.png")
-        lines += ["", f"## Learning curve ({args.curve}, 10 episodes per point)", "", f"![curve]({png.name})", "", curve_table(args.curve, png)]
+    domains = []
+    for name in args.model:
+        domain, rows = evaluate_model(name, args.episodes, args.seed)
+        domains.append(domain)
+        for task, zs, rz, ra in rows:
+            published = PUBLISHED_FB.get((domain, task))
+            share = "" if not published else f"{zs.mean() / published:.2f}"
+            lines.append(
+                f"| `{name}` | {task} | {cell(zs)} | {cell(rz)} | {cell(ra)} | {'yes' if above_random(zs, rz, ra) else '**no**'} "
+                f"| {'' if published is None else published} | {share} |"
+            )
+    for domain, curve in curves.items():
+        png = args.out.with_name(f"{args.out.stem}_curve_{domain}.png")
+        lines += ["", f"## {domain}: learning curve ({curve}, 10 episodes per point)", "", f"![curve]({png.name})", "", curve_table(curve, png)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
