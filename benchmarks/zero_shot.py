@@ -20,6 +20,7 @@ import csv
 import platform
 import sys
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
@@ -121,9 +122,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--curve", nargs="*", default=[], metavar="DOMAIN=CSV", help="zero_shot.csv of a pretraining run, per domain")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
+    parser.add_argument("--jobs", type=int, default=1, help="models evaluated in parallel processes (default 1)")
     args = parser.parse_args()
-    if args.episodes < 1:
-        raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
+    if args.episodes < 1 or args.jobs < 1:
+        raise SystemExit(f"--episodes and --jobs must be at least 1, got {args.episodes} and {args.jobs}")
     curves = parse_curves(args.curve)
     torch.set_num_threads(1)
 
@@ -143,10 +145,9 @@ def main() -> None:
         "| published FB | share of published |",
         "|---|---|---|---|---|---|---:|---:|",
     ]
-    domains = []
-    for name in args.model:
-        domain, rows = evaluate_model(name, args.episodes, args.seed)
-        domains.append(domain)
+    with ProcessPoolExecutor(max_workers=args.jobs, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        results = list(pool.map(evaluate_model, args.model, [args.episodes] * len(args.model), [args.seed] * len(args.model)))
+    for name, (domain, rows) in zip(args.model, results):
         for task, zs, rz, ra in rows:
             published = PUBLISHED_FB.get((domain, task))
             share = "" if not published else f"{zs.mean() / published:.2f}"
@@ -154,10 +155,10 @@ def main() -> None:
                 f"| `{name}` | {task} | {cell(zs)} | {cell(rz)} | {cell(ra)} | {'yes' if above_random(zs, rz, ra) else '**no**'} "
                 f"| {'' if published is None else published} | {share} |"
             )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     for domain, curve in curves.items():
         png = args.out.with_name(f"{args.out.stem}_curve_{domain}.png")
         lines += ["", f"## {domain}: learning curve ({curve}, 10 episodes per point)", "", f"![curve]({png.name})", "", curve_table(curve, png)]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
