@@ -441,8 +441,16 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expected_kind: str | None = None) -> BaseBFM:
-    """Load any BFM checkpoint folder (see the module docstring), validating every file."""
+    """Load any BFM checkpoint folder (see the module docstring), validating every file. A
+    Meta Motivo folder (its ``config.json`` has ``archi`` and no ``kind``) is loaded by
+    :func:`~sb3_latent.bfm.metamotivo.load_metamotivo`."""
+    from sb3_latent.bfm.metamotivo import MetaMotivoModel, is_metamotivo_folder, load_metamotivo
+
     path = Path(path)
+    if is_metamotivo_folder(path):
+        if expected_kind not in (None, MetaMotivoModel.kind):
+            raise CheckpointError(f"{path / CONFIG_FILE}: a Meta Motivo model, expected kind {expected_kind!r}")
+        return load_metamotivo(path, device=device)
     config = read_checkpoint_config(path)
     if expected_kind is not None and config["kind"] != expected_kind:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'kind' is {config['kind']!r}, expected {expected_kind!r}")

@@ -25,7 +25,15 @@ def pretrained_path(name: str) -> Path:
 
 
 def load_pretrained(name: str = "pointmass_maze_fb", device: str | torch.device = "cpu") -> BaseBFM:
-    """Load a shipped model by name, e.g. ``load_pretrained("pointmass_maze_fb")``."""
+    """Load a shipped model by name, e.g. ``load_pretrained("pointmass_maze_fb")``, or a Meta
+    Motivo release from the Hugging Face Hub by its repository id, e.g.
+    ``load_pretrained("facebook/metamotivo-S-1")`` (only its ``config.json`` and
+    ``model.safetensors`` are fetched, into huggingface_hub's cache:
+    :func:`~sb3_latent.bfm.metamotivo.download_metamotivo`)."""
+    if "/" in name:
+        from sb3_latent.bfm.metamotivo import download_metamotivo
+
+        return load_bfm(download_metamotivo(name), device=device)
     return load_bfm(pretrained_path(name), device=device)
 
 
