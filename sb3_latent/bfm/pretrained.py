@@ -49,6 +49,11 @@ def bfm_folder(source: str | os.PathLike) -> Path:
 
 def default_pretrained_name(domain: str) -> str:
     """Name of the shipped model used by default for ``domain``'s tasks."""
+    if domain == "humenv":
+        raise ValueError(
+            "no model is shipped for humenv: pass a Meta Motivo folder as bfm=..., or load one from the Hub with "
+            'sb3_latent.bfm.load_pretrained("facebook/metamotivo-S-1")'
+        )
     if domain not in DEFAULT_PRETRAINED:
         raise ValueError(f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead")
     return DEFAULT_PRETRAINED[domain]

@@ -1,4 +1,5 @@
-"""The 19 DMC evaluation tasks as Gymnasium envs, physics snapshot/restore and reward relabelling."""
+"""The 19 DMC evaluation tasks (and HumEnv's 54, when humenv is installed) as Gymnasium envs,
+physics snapshot/restore and reward relabelling."""
 
 import warnings
 
@@ -10,7 +11,17 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
     from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
     from sb3_latent.envs.relabel import relabel
-    from sb3_latent.envs.suite import EPISODE_STEPS, TASKS, all_env_ids, env_id, make_physics_env, parse_env_id
+    from sb3_latent.envs import humenv
+    from sb3_latent.envs.suite import (
+        EPISODE_STEPS,
+        TASKS,
+        all_env_ids,
+        domain_tasks,
+        env_id,
+        humenv_env_ids,
+        make_physics_env,
+        parse_env_id,
+    )
     from sb3_latent.envs.vector import DMCVectorEnv
 
 __all__ = [
@@ -19,6 +30,8 @@ __all__ = [
     "DMCTaskEnv",
     "DMCVectorEnv",
     "all_env_ids",
+    "domain_tasks",
+    "humenv_env_ids",
     "env_id",
     "flatten_observation",
     "make_physics_env",
@@ -30,16 +43,26 @@ __all__ = [
 
 def register_envs() -> None:
     """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks (``gym.make`` and ``gym.make_vec``),
+    and ``sb3_latent/humenv-<task>-v0`` for HumEnv's 54 when humenv is installed,
     and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
     (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
     any other with ``gym.make(id, bfm=path)``)."""
     # Imported here: the latent env itself imports this package.
     from sb3_latent.latent_env import latent_env_id
 
-    for domain, tasks in TASKS.items():
+    humenv_tasks = {humenv.DOMAIN: humenv.TASKS} if humenv.available() else {}
+    for domain, tasks in {**TASKS, **humenv_tasks}.items():
         for task in tasks:
             id = env_id(domain, task)
-            if id not in gym.registry:
+            if id not in gym.registry and domain == humenv.DOMAIN:
+                gym.register(
+                    id=id,
+                    entry_point="sb3_latent.envs.humenv:HumEnvTaskEnv",
+                    vector_entry_point="sb3_latent.envs.humenv:HumEnvVectorEnv",
+                    max_episode_steps=humenv.EPISODE_STEPS,
+                    kwargs={"task": task},
+                )
+            elif id not in gym.registry:
                 gym.register(
                     id=id,
                     entry_point="sb3_latent.envs.dmc_env:DMCTaskEnv",

@@ -4,6 +4,7 @@ import functools
 
 import numpy as np
 
+from sb3_latent.envs import humenv
 from sb3_latent.envs.suite import TaskEnvironment, make_physics_env, parse_env_id
 
 
@@ -23,11 +24,14 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
     computations that fill the sensors) with the control set, then call the task reward.
 
     :param env_id: a registered id such as ``sb3_latent/walker-flip-v0``
-    :param physics_states: ``physics.get_state()`` rows, shape ``[N, state_size]``
+    :param physics_states: ``physics.get_state()`` rows, shape ``[N, state_size]`` (HumEnv:
+        :func:`sb3_latent.envs.humenv.relabel`)
     :param actions: the actions, shape ``[N, action_dim]``
     :return: rewards, shape ``[N]``, float64
     """
     domain, task = parse_env_id(env_id)
+    if domain == humenv.DOMAIN:
+        return humenv.relabel(task, physics_states, actions)
     env = _scoring_env(env_id)
     state_size, action_dim = env.state_size, env.action_spec().shape[0]
     physics_states = np.asarray(physics_states, dtype=np.float64)

@@ -8,7 +8,7 @@ from dm_control.rl import control
 from dm_control.suite import cheetah, common, quadruped, walker
 from dm_control.utils import rewards
 
-from sb3_latent.envs import pointmass
+from sb3_latent.envs import humenv, pointmass
 
 EPISODE_STEPS = 1000
 
@@ -36,30 +36,43 @@ def env_id(domain: str, task: str) -> str:
 
 
 def all_env_ids() -> list[str]:
-    """The ids of all 19 tasks."""
+    """The ids of all 19 DMC tasks (the HumEnv ids: :func:`humenv_env_ids`)."""
     return [env_id(domain, task) for domain, tasks in TASKS.items() for task in tasks]
+
+
+def humenv_env_ids() -> list[str]:
+    """The ids of the 54 HumEnv tasks (registered when humenv is installed)."""
+    return [env_id(humenv.DOMAIN, task) for task in humenv.TASKS]
+
+
+def domain_tasks(domain: str) -> tuple[str, ...]:
+    """The tasks of a domain: :data:`TASKS`, or HumEnv's 54."""
+    if domain == humenv.DOMAIN:
+        return humenv.TASKS
+    if domain not in TASKS:
+        raise ValueError(f"Unknown domain {domain!r}, expected one of {(*TASKS, humenv.DOMAIN)}")
+    return TASKS[domain]
 
 
 def parse_env_id(id: str) -> tuple[str, str]:
     """
     Inverse of :func:`env_id`.
 
-    :param id: an id such as ``sb3_latent/cheetah-run_backward-v0``
+    :param id: an id such as ``sb3_latent/cheetah-run_backward-v0`` or ``sb3_latent/humenv-jump-2-v0``
     :return: ``(domain, task)``
     """
     prefix, suffix = f"{_NAMESPACE}/", f"-{_VERSION}"
     name = id[len(prefix) : -len(suffix)] if id.startswith(prefix) and id.endswith(suffix) else ""
     domain, _, task = name.partition("-")
-    if domain not in TASKS or task not in TASKS[domain]:
-        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids()}")
+    known = TASKS.get(domain, humenv.TASKS if domain == humenv.DOMAIN else ())
+    if task not in known:
+        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids()} or sb3_latent/humenv-<task>-v0 for a HumEnv task")
     return domain, task
 
 
 def _check_task(domain: str, task: str) -> None:
-    if domain not in TASKS:
-        raise ValueError(f"Unknown domain {domain!r}, expected one of {tuple(TASKS)}")
-    if task not in TASKS[domain]:
-        raise ValueError(f"Unknown {domain} task {task!r}, expected one of {TASKS[domain]}")
+    if task not in domain_tasks(domain):
+        raise ValueError(f"Unknown {domain} task {task!r}, expected one of {domain_tasks(domain)}")
 
 
 class WalkerFlip(walker.PlanarWalker):
@@ -207,6 +220,8 @@ def make_physics_env(
     :param task_kwargs: pointmass only: ``reach_margin`` and ``start`` (see :class:`~sb3_latent.envs.pointmass.PointMassMaze`)
     :return: the environment
     """
+    if domain not in TASKS:
+        raise ValueError(f"{domain!r} is not a DMC domain: expected one of {tuple(TASKS)}")
     _check_task(domain, task)
     if task_kwargs and domain != "pointmass_maze":
         raise TypeError(f"{domain} tasks take no extra arguments, got {sorted(task_kwargs)}")
