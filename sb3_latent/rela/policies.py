@@ -108,18 +108,31 @@ class BFMActor(BasePolicy):
     :param z_dim: latent dimension d of the BFM.
     :param hidden_dim: hidden width of the BFM actor.
     :param embedding_dim: embedding width of the BFM actor.
+    :param actor_arch: for a BFM whose actor is not :class:`~sb3_latent.bfm.nn.ActorNetwork`, its
+        ``actor_arch()`` (plain JSON values; e.g. Meta Motivo's), which builds the network instead.
     """
 
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, z_dim: int, hidden_dim: int, embedding_dim: int) -> None:
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        z_dim: int,
+        hidden_dim: int,
+        embedding_dim: int,
+        actor_arch: dict[str, Any] | None = None,
+    ) -> None:
         super().__init__(observation_space, action_space, squash_output=True)
-        self.z_dim, self.hidden_dim, self.embedding_dim = z_dim, hidden_dim, embedding_dim
-        obs_dim = spaces.flatdim(observation_space)
-        self.net = ActorNetwork(obs_dim, get_action_dim(action_space), z_dim, hidden_dim, embedding_dim)
+        self.z_dim, self.hidden_dim, self.embedding_dim, self.actor_arch = z_dim, hidden_dim, embedding_dim, actor_arch
+        obs_dim, action_dim = spaces.flatdim(observation_space), get_action_dim(action_space)
+        if actor_arch is None:
+            self.net: nn.Module = ActorNetwork(obs_dim, action_dim, z_dim, hidden_dim, embedding_dim)
+        else:
+            self.net = build_actor(obs_dim, action_dim, z_dim, actor_arch)
         self.register_buffer("z", th.zeros(z_dim))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(z_dim=self.z_dim, hidden_dim=self.hidden_dim, embedding_dim=self.embedding_dim)
+        data.update(z_dim=self.z_dim, hidden_dim=self.hidden_dim, embedding_dim=self.embedding_dim, actor_arch=self.actor_arch)
         return data
 
     def copy_from(self, bfm: BaseBFM, z: th.Tensor) -> None:
@@ -142,8 +155,20 @@ class BFMActor(BasePolicy):
         """Nothing to do: the weights are unconstrained."""
 
 
-def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, int]:
-    """The architecture of ``bfm``'s actor, as policy kwargs (plain ints, saved with the model)."""
+def build_actor(obs_dim: int, action_dim: int, z_dim: int, actor_arch: dict[str, Any]) -> nn.Module:
+    """A fresh actor network of the architecture ``actor_arch`` (a BFM's ``actor_arch()``)."""
+    from sb3_latent.bfm.metamotivo import MetaMotivoModel, MetaMotivoPolicy
+
+    if actor_arch.get("kind") != MetaMotivoModel.kind:
+        raise ValueError(f"actor_arch of kind {actor_arch.get('kind')!r}: only {MetaMotivoModel.kind!r} actors are built from an actor_arch")
+    return MetaMotivoPolicy(obs_dim, action_dim, z_dim, actor_arch["actor"], actor_arch["norm_obs"])
+
+
+def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, Any]:
+    """The architecture of ``bfm``'s actor, as policy kwargs (plain values, saved with the model)."""
+    if hasattr(bfm, "actor_arch"):
+        hidden = bfm.actor_arch()["actor"]["hidden_dim"]
+        return {"z_dim": bfm.z_dim, "actor_hidden_dim": hidden, "actor_embedding_dim": hidden // 2, "actor_arch": bfm.actor_arch()}
     return {"z_dim": bfm.z_dim, "actor_hidden_dim": bfm.config.hidden_dim, "actor_embedding_dim": bfm.config.embedding_dim}
 
 
@@ -162,6 +187,7 @@ class ResidualLatentPolicy(BasePolicy):
     :param z_dim: latent dimension d of the BFM.
     :param actor_hidden_dim: hidden width of the BFM actor (used by ``adapt="actor"``).
     :param actor_embedding_dim: embedding width of the BFM actor (used by ``adapt="actor"``).
+    :param actor_arch: the BFM's ``actor_arch()`` where its actor is not an ActorNetwork (see :class:`BFMActor`).
     :param adapt: ``"z"``: search the latent z through the frozen BFM actor (ReLA);
         ``"actor"``: train all weights of a copy of the BFM actor (ReLA-a).
     :param residual_critic: frozen psi^T w_r plus a residual MLP (True) or a critic from
@@ -189,6 +215,7 @@ class ResidualLatentPolicy(BasePolicy):
         z_dim: int,
         actor_hidden_dim: int,
         actor_embedding_dim: int,
+        actor_arch: dict[str, Any] | None = None,
         adapt: str = "z",
         residual_critic: bool = True,
         critic_arch: list[int] | None = None,
@@ -209,6 +236,7 @@ class ResidualLatentPolicy(BasePolicy):
             squash_output=True,
         )
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
+        self.actor_arch = actor_arch
         self.adapt = adapt
         self.residual_critic = residual_critic
         self.critic_arch = list(critic_arch or (RESIDUAL_CRITIC_ARCH if residual_critic else SCRATCH_CRITIC_ARCH))
@@ -222,7 +250,9 @@ class ResidualLatentPolicy(BasePolicy):
         if self.adapt == "z":
             self.actor = LatentActor(self.observation_space, self.action_space, self.z_dim)
         else:
-            self.actor = BFMActor(self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim)
+            self.actor = BFMActor(
+                self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+            )
         self.critic = self._make_critic()
         self.critic_target = self._make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -260,6 +290,7 @@ class ResidualLatentPolicy(BasePolicy):
             z_dim=self.z_dim,
             actor_hidden_dim=self.actor_hidden_dim,
             actor_embedding_dim=self.actor_embedding_dim,
+            actor_arch=self.actor_arch,
             adapt=self.adapt,
             residual_critic=self.residual_critic,
             critic_arch=self.critic_arch,
@@ -347,6 +378,7 @@ class ZeroShotTD3Policy(TD3Policy):
     :param z_dim: latent dimension d of the BFM.
     :param actor_hidden_dim: hidden width of the BFM actor.
     :param actor_embedding_dim: embedding width of the BFM actor.
+    :param actor_arch: the BFM's ``actor_arch()`` where its actor is not an ActorNetwork (see :class:`BFMActor`).
     :param net_arch: the critic's hidden layers (default 2x1024, paper appendix); the
         actor's architecture is the BFM's.
     :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`;
@@ -364,23 +396,27 @@ class ZeroShotTD3Policy(TD3Policy):
         z_dim: int,
         actor_hidden_dim: int,
         actor_embedding_dim: int,
+        actor_arch: dict[str, Any] | None = None,
         net_arch: list[int] | dict[str, list[int]] | None = None,
         **kwargs: Any,
     ) -> None:
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
+        self.actor_arch = actor_arch
         optimizer_class = kwargs.setdefault("optimizer_class", th.optim.Adam)
         kwargs["optimizer_kwargs"] = default_optimizer_kwargs(optimizer_class, kwargs.get("optimizer_kwargs"))
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs)
         self.register_buffer("z_r", th.zeros(z_dim))
 
     def make_actor(self, features_extractor: Any = None) -> BFMActor:
-        return BFMActor(self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim).to(
-            self.device
-        )
+        return BFMActor(
+            self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+        ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(z_dim=self.z_dim, actor_hidden_dim=self.actor_hidden_dim, actor_embedding_dim=self.actor_embedding_dim)
+        data.update(
+            z_dim=self.z_dim, actor_hidden_dim=self.actor_hidden_dim, actor_embedding_dim=self.actor_embedding_dim, actor_arch=self.actor_arch
+        )
         return data
 
     def init_adaptation(self, bfm: BaseBFM, z_r: th.Tensor, z_init: th.Tensor) -> None:

@@ -215,7 +215,10 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         return self.policy.z_r.cpu().numpy().copy()
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["bfm", "_zero_shot"]  # type: ignore[misc]
+        # SB3's TD3 gathers the actor's and critic's "running_" buffers (batch-norm statistics,
+        # e.g. a Meta Motivo actor's frozen normaliser) into lists that _setup_model rebuilds.
+        batch_norm_lists = [f"{net}_batch_norm_stats{suffix}" for net in ("actor", "critic") for suffix in ("", "_target")]
+        return super()._excluded_save_params() + ["bfm", "_zero_shot", *batch_norm_lists]  # type: ignore[misc]
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """The replay buffer as an ``.npz`` (arrays and a JSON header), not SB3's pickle."""
