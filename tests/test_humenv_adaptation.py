@@ -1,14 +1,20 @@
 """LoLA, ReLA and TD3(I) on a HumEnv task with a tiny Meta Motivo-format model at HumEnv's
 dimensions (random weights): a few updates, save/load, the BFM fingerprint check."""
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 
 from sb3_latent import LoLA, ReLA, TD3Init
 from sb3_latent.bfm import InferenceBuffer, load_bfm
 from sb3_latent.bfm.metamotivo import random_metamotivo, s1_archi
 from sb3_latent.envs import env_id
+from sb3_latent.envs.humenv import TASKS
+from sb3_latent.zoo import LATENT_ACTION_ALGOS, ZOO_HYPERPARAMS_DIR
 
 pytest.importorskip("humenv")
 TASK_ID = env_id("humenv", "move-ego-0-2")
@@ -80,3 +86,27 @@ def test_td3_init_copies_the_meta_motivo_actor_and_learns(bfm_folder, tmp_path):
     model.save(tmp_path / "td3i")
     loaded = TD3Init.load(tmp_path / "td3i", env=TASK_ID)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def _zoo(*args: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sb3_latent.train", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.parametrize("algo", ["lola", "rela", "td3_init"])
+def test_zoo_yaml_has_every_humenv_id(algo):
+    entries = yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{algo}.yml").read_text())
+    suffix = "-latent-v0" if algo in LATENT_ACTION_ALGOS else "-v0"
+    for task in TASKS:
+        assert entries[f"sb3_latent/humenv-{task}{suffix}"]["n_timesteps"] == 6000  # 20 episodes of 300 steps
+
+
+def test_lola_and_rela_through_the_zoo(bfm_folder, tmp_path):
+    result = _zoo("--algo", "lola", "--env", LATENT_ID, "-n", "40", "--eval-freq", "-1", "-f", "logs",
+                  "--env-kwargs", f"bfm:'{bfm_folder}'", "-params", "n_trajectories:4", "n_latents_per_state:2",
+                  "lookahead_horizon:5", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "logs" / "lola" / f"{LATENT_ID.replace('/', '-')}_1" / f"{LATENT_ID.replace('/', '-')}.zip").is_file()
+    result = _zoo("--algo", "rela", "--env", TASK_ID, "-n", "30", "--eval-freq", "-1", "-f", "logs",
+                  "-params", f"bfm:'{bfm_folder}'", "batch_size:16", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "logs" / "rela" / f"{TASK_ID.replace('/', '-')}_1" / f"{TASK_ID.replace('/', '-')}.zip").is_file()
