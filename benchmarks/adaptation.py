@@ -5,7 +5,7 @@
     python benchmarks/adaptation.py --preset cpu --ray --address auto    # an existing cluster
 
 For each (BFM, task, algorithm, seed): evaluate the zero-shot policy, adapt for ``episodes``
-episodes of env interaction (1000 env steps each; LoLA's lookahead rollouts count), and
+episodes of env interaction (an episode is 1000 env steps, 300 on HumEnv; LoLA's lookahead rollouts count), and
 every ``eval_every`` episodes evaluate the deterministic policy over ``eval_episodes``
 episodes. Each evaluation is one row of ``<out>/runs.csv`` (return, improvement over zero-shot
 in %, cosine of z to z_r where the algorithm has a latent). Finished runs are skipped when
@@ -41,6 +41,13 @@ FIELDS = [
     "zero_shot", "improvement_pct", "cos_sim_zr", "wall_s",
 ]
 EPISODE_STEPS = 1000
+
+
+def episode_steps(task: str) -> int:
+    """Env steps of one episode of the task env ``task`` (1000 for DMC, 300 for HumEnv)."""
+    from sb3_latent.envs import humenv, parse_env_id
+
+    return humenv.EPISODE_STEPS if parse_env_id(task)[0] == humenv.DOMAIN else EPISODE_STEPS
 
 
 def searches_latents(model) -> bool:
@@ -192,7 +199,7 @@ def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
         # Learn up to the point's cumulative budget. An algorithm that steps in blocks (one LoLA
         # update is k x m x n env steps) may pass it by less than one block; the overshoot does
         # not accumulate, and ``env_steps`` records the true count.
-        remaining = episodes * EPISODE_STEPS - model.num_timesteps
+        remaining = episodes * episode_steps(spec.task) - model.num_timesteps
         if remaining > 0:
             model.learn(remaining, reset_num_timesteps=False)
         returns, cos = evaluate(model, env, spec.eval_episodes, seed=10_000 + spec.seed)
@@ -317,7 +324,7 @@ def plot_curves(stats: dict[str, dict[int, tuple[float, float, float]]], ylabel:
         ax.plot(x, iqm, label=algo, marker=".")
         ax.fill_between(x, low, high, alpha=0.2)
     ax.axhline(0.0 if "improvement" in ylabel else 1.0, color="gray", lw=0.8, ls="--")
-    ax.set_xlabel("episodes of adaptation (1000 env steps each)")
+    ax.set_xlabel("episodes of adaptation")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -412,6 +419,7 @@ def write_report(csv_path: Path, command: str) -> Path:
     :data:`HAND_WRITTEN_MARKER` (which ends every report) in an existing report is kept; an
     existing report without the marker is renamed ``adaptation.earlier.md``, never overwritten."""
     from sb3_latent.bfm.train import unused_name
+    from sb3_latent.envs import parse_env_id
 
     all_rows = read_rows(csv_path)
     full, variants = split_variants(all_rows)
@@ -432,7 +440,7 @@ def write_report(csv_path: Path, command: str) -> Path:
         "",
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
-        "A point is labelled with its budget in episodes of 1000 env steps; an algorithm that learns in blocks (one LoLA update "
+        "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks (one LoLA update "
         "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a multiple of "
         "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
         "of the command that ran it, which the CSV does not record.",
@@ -447,7 +455,7 @@ def write_report(csv_path: Path, command: str) -> Path:
         variant_rows = [r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)]
         variant_improvement = aggregate(variant_rows, "improvement_pct")
         plot_curves(variant_improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement_variants.png")
-        variant_tasks = sorted({task.split("-")[1] for task, _ in cells})
+        variant_tasks = sorted({parse_env_id(task)[1] for task, _ in cells})
         lines += ["", f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
                   "", "![variants](improvement_variants.png)", "", *improvement_lines(variant_rows, variant_improvement)]
     rows = all_rows
@@ -462,7 +470,7 @@ def write_report(csv_path: Path, command: str) -> Path:
             final = np.array([r["return_mean"] for r in cell if r["episodes"] == last])
             zero = np.array([r["return_mean"] for r in cell if r["episodes"] == 0])
             lines.append(
-                f"| {algo} | {task.split('-')[1]} | {len(final)} | {last} | {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
+                f"| {algo} | {parse_env_id(task)[1]} | {len(final)} | {last} | {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
                 f"| {final.mean():.1f} [{final.min():.1f}-{final.max():.1f}] |"
             )
     for algo in sorted({r["algo"] for r in rows}):
@@ -489,12 +497,12 @@ def write_report(csv_path: Path, command: str) -> Path:
 def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     """The grid's runs; ``args`` as :func:`main` completes them (budgets and seeds filled in from the preset)."""
     from sb3_latent.bfm.pretrained import pretrained_path
-    from sb3_latent.envs import TASKS, env_id
+    from sb3_latent.envs import domain_tasks, env_id
 
     # A shipped model is keyed by its name (the CSV then resumes on any clone), a folder by its path.
     bfm = args.bfm if Path(args.bfm).is_dir() else pretrained_path(args.bfm).name
     domain = args.domain
-    tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else TASKS[domain])]
+    tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else domain_tasks(domain))]
     seeds = range(args.seed_offset, args.seed_offset + args.seeds)
     return [
         RunSpec(
