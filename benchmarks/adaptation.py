@@ -440,7 +440,8 @@ def write_report(csv_path: Path, command: str) -> Path:
         "",
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
-        "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks (one LoLA update "
+        "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks "
+        "(one LoLA update "
         "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a multiple of "
         "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
         "of the command that ran it, which the CSV does not record.",
@@ -470,7 +471,8 @@ def write_report(csv_path: Path, command: str) -> Path:
             final = np.array([r["return_mean"] for r in cell if r["episodes"] == last])
             zero = np.array([r["return_mean"] for r in cell if r["episodes"] == 0])
             lines.append(
-                f"| {algo} | {parse_env_id(task)[1]} | {len(final)} | {last} | {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
+                f"| {algo} | {parse_env_id(task)[1]} | {len(final)} | {last} "
+                f"| {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
                 f"| {final.mean():.1f} [{final.min():.1f}-{final.max():.1f}] |"
             )
     for algo in sorted({r["algo"] for r in rows}):

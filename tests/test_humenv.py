@@ -72,7 +72,7 @@ def test_batched_env_matches_single_env():
     np.testing.assert_array_equal(obs, np.stack(single_obs))
     for action in _rollout(envs, 5):
         actions = np.stack([action, -action])
-        obs, reward, terminated, truncated, _ = envs.step(actions)
+        obs, reward, *_ = envs.step(actions)
         for i, env in enumerate(singles):
             o, r, *_ = env.step(actions[i])
             np.testing.assert_array_equal(obs[i], o)

@@ -63,8 +63,15 @@ def test_lola_learns_saves_and_checks_the_bfm(bfm_folder, tmp_path):
 
 
 def test_rela_learns_and_saves(bfm_folder, tmp_path):
-    model = ReLA("BFMPolicy", TASK_ID, bfm=str(bfm_folder), batch_size=16, warm_start_steps=20, seed=0,
-                 replay_buffer_kwargs=NO_PARTS_CACHE)
+    model = ReLA(
+        "BFMPolicy",
+        TASK_ID,
+        bfm=str(bfm_folder),
+        batch_size=16,
+        warm_start_steps=20,
+        seed=0,
+        replay_buffer_kwargs=NO_PARTS_CACHE,
+    )
     z0 = model.z
     model.learn(40)
     assert not np.allclose(model.z, z0) and np.isclose(np.linalg.norm(model.z), np.sqrt(8), atol=1e-5)
@@ -77,8 +84,15 @@ def test_rela_learns_and_saves(bfm_folder, tmp_path):
 
 def test_td3_init_copies_the_meta_motivo_actor_and_learns(bfm_folder, tmp_path):
     bfm = load_bfm(bfm_folder)
-    model = TD3Init("BFMPolicy", TASK_ID, bfm=str(bfm_folder), batch_size=16, warm_start_steps=20, seed=0,
-                    policy_kwargs={"net_arch": [32, 32]})
+    model = TD3Init(
+        "BFMPolicy",
+        TASK_ID,
+        bfm=str(bfm_folder),
+        batch_size=16,
+        warm_start_steps=20,
+        seed=0,
+        policy_kwargs={"net_arch": [32, 32]},
+    )
     obs = gym.make(TASK_ID).reset(seed=0)[0]
     z_r = model.policy.z_r
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], bfm.act(obs[None], z_r)[0].numpy(), atol=1e-6)
@@ -89,7 +103,9 @@ def test_td3_init_copies_the_meta_motivo_actor_and_learns(bfm_folder, tmp_path):
 
 
 def _zoo(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sb3_latent.train", *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "sb3_latent.train", *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 @pytest.mark.parametrize("algo", ["lola", "rela", "td3_init"])
@@ -101,12 +117,42 @@ def test_zoo_yaml_has_every_humenv_id(algo):
 
 
 def test_lola_and_rela_through_the_zoo(bfm_folder, tmp_path):
-    result = _zoo("--algo", "lola", "--env", LATENT_ID, "-n", "40", "--eval-freq", "-1", "-f", "logs",
-                  "--env-kwargs", f"bfm:'{bfm_folder}'", "-params", "n_trajectories:4", "n_latents_per_state:2",
-                  "lookahead_horizon:5", cwd=tmp_path)
+    result = _zoo(
+        "--algo",
+        "lola",
+        "--env",
+        LATENT_ID,
+        "-n",
+        "40",
+        "--eval-freq",
+        "-1",
+        "-f",
+        "logs",
+        "--env-kwargs",
+        f"bfm:'{bfm_folder}'",
+        "-params",
+        "n_trajectories:4",
+        "n_latents_per_state:2",
+        "lookahead_horizon:5",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "logs" / "lola" / f"{LATENT_ID.replace('/', '-')}_1" / f"{LATENT_ID.replace('/', '-')}.zip").is_file()
-    result = _zoo("--algo", "rela", "--env", TASK_ID, "-n", "30", "--eval-freq", "-1", "-f", "logs",
-                  "-params", f"bfm:'{bfm_folder}'", "batch_size:16", cwd=tmp_path)
+    result = _zoo(
+        "--algo",
+        "rela",
+        "--env",
+        TASK_ID,
+        "-n",
+        "30",
+        "--eval-freq",
+        "-1",
+        "-f",
+        "logs",
+        "-params",
+        f"bfm:'{bfm_folder}'",
+        "batch_size:16",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "logs" / "rela" / f"{TASK_ID.replace('/', '-')}_1" / f"{TASK_ID.replace('/', '-')}.zip").is_file()

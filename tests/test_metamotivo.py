@@ -11,9 +11,14 @@ import torch
 
 from sb3_latent.bfm import CheckpointError, bfm_fingerprint, load_bfm, load_pretrained
 from sb3_latent.bfm.metamotivo import MetaMotivoConfig, MetaMotivoModel, load_inference_buffer, random_metamotivo, s1_archi
+from sb3_latent.bfm.metamotivo import main as metamotivo_cli
 
 DATA = Path(__file__).parent / "data" / "metamotivo"
-VARIANTS = {"simple": ("model", "reference"), "residual": ("model_residual", "reference_residual"), "fb": ("model_fb", "reference_fb")}
+VARIANTS = {
+    "simple": ("model", "reference"),
+    "residual": ("model_residual", "reference_residual"),
+    "fb": ("model_fb", "reference_fb"),
+}
 ATOL = 1e-5
 
 
@@ -162,6 +167,10 @@ def test_inference_buffer_formats(tmp_path):
     again = load_inference_buffer(tmp_path / "with_buffer" / "inference_buffer.safetensors")
     np.testing.assert_array_equal(again.action, arrays["action"])
     assert load_bfm(tmp_path / "with_buffer").inference_buffer is not None
+    metamotivo_cli(
+        [str(DATA / "model"), "--buffer", str(tmp_path / "grouped.hdf5"), "--buffer-size", "6", "--out", str(tmp_path / "cli")]
+    )
+    assert len(load_bfm(tmp_path / "cli").inference_buffer) == 6
     del arrays["next_qvel"]
     with h5py.File(tmp_path / "broken.hdf5", "w") as f:
         for key, value in arrays.items():

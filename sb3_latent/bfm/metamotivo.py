@@ -23,7 +23,7 @@ import os
 import socket
 import urllib.parse
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
@@ -117,11 +117,17 @@ class MetaMotivoConfig:
             if block is None:
                 continue
             if block.get("model", "simple") not in EMBEDDING_MODELS:
-                raise CheckpointError(f"{source}: field 'archi.{name}.model' is {block.get('model')!r}, expected one of {EMBEDDING_MODELS}")
+                raise CheckpointError(
+                    f"{source}: field 'archi.{name}.model' is {block.get('model')!r}, expected one of {EMBEDDING_MODELS}"
+                )
             if block.get("ensemble_mode", "batch") != "batch":
-                raise CheckpointError(f"{source}: field 'archi.{name}.ensemble_mode' is {block['ensemble_mode']!r}: only 'batch' is supported")
+                raise CheckpointError(
+                    f"{source}: field 'archi.{name}.ensemble_mode' is {block['ensemble_mode']!r}: only 'batch' is supported"
+                )
             if block.get("embedding_layers", 2) < 2:
-                raise CheckpointError(f"{source}: field 'archi.{name}.embedding_layers' is {block['embedding_layers']!r}, expected >= 2")
+                raise CheckpointError(
+                    f"{source}: field 'archi.{name}.embedding_layers' is {block['embedding_layers']!r}, expected >= 2"
+                )
         known = {f.name for f in dataclasses.fields(cls)}
         return cls(**{key: value for key, value in data.items() if key in known})
 
@@ -190,7 +196,9 @@ def embedding(n: int, in_dim: int, block: dict[str, Any]) -> nn.Sequential:
     hidden, layers = block["hidden_dim"], block.get("embedding_layers", 2)
     if block.get("model", "simple") == "residual":
         return nn.Sequential(
-            Block(n, in_dim, hidden, True), *[ResidualBlock(n, hidden) for _ in range(layers - 2)], Block(n, hidden, hidden // 2, True)
+            Block(n, in_dim, hidden, True),
+            *[ResidualBlock(n, hidden) for _ in range(layers - 2)],
+            Block(n, hidden, hidden // 2, True),
         )
     modules: list[nn.Module] = [_linear(n, in_dim, hidden), _layer_norm(n, hidden), nn.Tanh()]
     for _ in range(layers - 2):
@@ -325,7 +333,9 @@ class MetaMotivoModel(BaseBFM):
     config_class = MetaMotivoConfig
     config: MetaMotivoConfig
 
-    def __init__(self, obs_dim: int, action_dim: int, config: MetaMotivoConfig, domain: str | None = None, preset: str | None = None):
+    def __init__(
+        self, obs_dim: int, action_dim: int, config: MetaMotivoConfig, domain: str | None = None, preset: str | None = None
+    ):
         super().__init__(obs_dim, action_dim, config, domain=domain, preset=preset)
         archi, z_dim = config.archi, config.z_dim
         self._backward_map = BackwardMap(obs_dim, z_dim, archi["b"])
@@ -484,7 +494,9 @@ def is_metamotivo_folder(path: str | os.PathLike) -> bool:
     return isinstance(data, dict) and "archi" in data and "kind" not in data
 
 
-def load_metamotivo(path: str | os.PathLike, device: str | torch.device = "cpu", discount: float = DEFAULT_DISCOUNT) -> MetaMotivoModel:
+def load_metamotivo(
+    path: str | os.PathLike, device: str | torch.device = "cpu", discount: float = DEFAULT_DISCOUNT
+) -> MetaMotivoModel:
     """Load a Meta Motivo folder (``config.json`` + ``model.safetensors``; an
     ``inference_buffer.safetensors`` saved by sb3-latent is attached too). Nothing is unpickled.
 
@@ -505,7 +517,9 @@ def load_metamotivo(path: str | os.PathLike, device: str | torch.device = "cpu",
     expected = model.state_dict()
     missing, unexpected = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
     if missing or unexpected:
-        raise CheckpointError(f"{path / WEIGHTS_FILE}: tensors missing {missing[:5]}, unexpected {unexpected[:5]} (for {CONFIG_FILE}'s archi)")
+        raise CheckpointError(
+            f"{path / WEIGHTS_FILE}: tensors missing {missing[:5]}, unexpected {unexpected[:5]} (for {CONFIG_FILE}'s archi)"
+        )
     for key, value in expected.items():
         if weights[key].shape != value.shape:
             raise CheckpointError(
@@ -523,9 +537,7 @@ def load_metamotivo(path: str | os.PathLike, device: str | torch.device = "cpu",
     return model
 
 
-def random_metamotivo(
-    obs_dim: int, action_dim: int, archi: dict[str, Any], seed: int = 0, **config: Any
-) -> MetaMotivoModel:
+def random_metamotivo(obs_dim: int, action_dim: int, archi: dict[str, Any], seed: int = 0, **config: Any) -> MetaMotivoModel:
     """A Meta Motivo model of the given shapes with random weights (and random normaliser
     statistics), for tests and speed measurements without the released weights.
 
@@ -541,7 +553,9 @@ def random_metamotivo(
     return model.eval().requires_grad_(False)
 
 
-def s1_archi(z_dim: int = 256, hidden_dim: int = 1024, backward_hidden_dim: int = 256, discriminator_hidden_dim: int = 1024) -> dict[str, Any]:
+def s1_archi(
+    z_dim: int = 256, hidden_dim: int = 1024, backward_hidden_dim: int = 256, discriminator_hidden_dim: int = 1024
+) -> dict[str, Any]:
     """The ``archi`` of the released S-1 ... S-5 models (FB-CPR, "simple" networks); smaller
     widths give a model of the same layout."""
     simple = {"hidden_dim": hidden_dim, "model": "simple", "hidden_layers": 2, "embedding_layers": 2}
@@ -571,16 +585,22 @@ def download_metamotivo(repo_id: str, cache_dir: str | os.PathLike | None = None
     try:
         from huggingface_hub import constants, hf_hub_download
     except ImportError as error:
-        raise CheckpointError(f"{repo_id}: huggingface_hub is not installed (pip install huggingface_hub); or {manual}") from error
+        raise CheckpointError(
+            f"{repo_id}: huggingface_hub is not installed (pip install huggingface_hub); or {manual}"
+        ) from error
     try:
         files = [Path(hf_hub_download(repo_id, name, cache_dir=cache_dir, local_files_only=True)) for name in HUB_FILES]
     except Exception:  # not (all) in the cache: fetch them below
         if constants.HF_HUB_OFFLINE or not _reachable(constants.ENDPOINT):
-            raise CheckpointError(f"{repo_id}: not in the Hugging Face cache and the Hub ({constants.ENDPOINT}) cannot be reached; {manual}") from None
+            raise CheckpointError(
+                f"{repo_id}: not in the Hugging Face cache and the Hub ({constants.ENDPOINT}) cannot be reached; {manual}"
+            ) from None
         try:
             files = [Path(hf_hub_download(repo_id, name, cache_dir=cache_dir)) for name in HUB_FILES]
         except Exception as error:  # unknown repo, HTTP errors: huggingface_hub raises many types
-            raise CheckpointError(f"{repo_id}: could not fetch {', '.join(HUB_FILES)} from the Hugging Face Hub ({error}); {manual}") from error
+            raise CheckpointError(
+                f"{repo_id}: could not fetch {', '.join(HUB_FILES)} from the Hugging Face Hub ({error}); {manual}"
+            ) from error
     folders = {file.parent for file in files}
     if len(folders) != 1:
         raise CheckpointError(f"{repo_id}: the Hub files landed in different folders {sorted(map(str, folders))}")
@@ -642,7 +662,11 @@ def load_inference_buffer(path: str | os.PathLike, size: int | None = None, seed
         if len(set(rows.values())) != 1:
             raise CheckpointError(f"{path}: datasets have different numbers of rows: {rows}")
         n = rows["observation"]
-        index = slice(None) if size is None or size >= n else np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False))
+        index = (
+            slice(None)
+            if size is None or size >= n
+            else np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False))
+        )
         arrays = {name: np.asarray(d[index]) for name, d in datasets.items()}
     next_physics = np.concatenate([arrays["next_qpos"], arrays["next_qvel"]], axis=1).astype(np.float64)
     return InferenceBuffer(
@@ -651,3 +675,47 @@ def load_inference_buffer(path: str | os.PathLike, size: int | None = None, seed
         next_observation=arrays["next_observation"].astype(np.float32),
         next_physics=next_physics,
     )
+
+
+#: The inference buffer of the Hub releases (HDF5, 2.8 GB), relative to the repository.
+HUB_INFERENCE_BUFFER = "data/buffer_inference_500000.hdf5"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m sb3_latent.bfm.metamotivo SOURCE --out FOLDER``: write a Meta Motivo model
+    with ``--buffer-size`` rows of its inference buffer as one folder, ready for
+    ``bfm=FOLDER`` (the latent envs, LoLA, ReLA, the zoo)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__.split("\n")[0].strip("`"))
+    parser.add_argument("source", help="a Meta Motivo folder or a Hub id (e.g. facebook/metamotivo-S-1)")
+    parser.add_argument(
+        "--buffer", default=None, help=f"an inference buffer file (default: the Hub release's {HUB_INFERENCE_BUFFER})"
+    )
+    parser.add_argument(
+        "--buffer-size", type=int, default=100_000, help="rows drawn from it (Meta Motivo's evaluation uses 100,000)"
+    )
+    parser.add_argument("--out", required=True, help="the folder to write")
+    args = parser.parse_args(argv)
+    from sb3_latent.bfm.base import load_bfm
+    from sb3_latent.bfm.pretrained import load_pretrained
+
+    try:
+        is_folder = Path(args.source).is_dir()
+        model = load_bfm(args.source) if is_folder else load_pretrained(args.source)
+        buffer = args.buffer
+        if buffer is None:
+            if is_folder:
+                raise SystemExit(f"{args.source}: a folder has no default inference buffer: pass --buffer")
+            from huggingface_hub import hf_hub_download
+
+            buffer = hf_hub_download(args.source, HUB_INFERENCE_BUFFER)
+        model.set_inference_buffer(load_inference_buffer(buffer, size=args.buffer_size))
+        model.save(args.out)
+    except CheckpointError as error:
+        raise SystemExit(str(error)) from error
+    print(f"wrote {args.out}: use it as bfm={args.out!r}")
+
+
+if __name__ == "__main__":
+    main()

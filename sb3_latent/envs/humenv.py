@@ -192,21 +192,31 @@ class HumEnvVectorEnv(VectorEnv):
         self._needs_reset[index] = False
         return self.envs[index].reset(seed=seed, options=None if state is None else {"state": state})[0]
 
-    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every copy.
 
         :param seed: one seed (copy ``i`` gets ``seed + i``) or one per copy.
         :param options: ``{"state": states}``, shape ``[num_envs, state_size]``.
         """
         super().reset(seed=seed if isinstance(seed, int) or seed is None else None)
-        seeds = [None] * self.num_envs if seed is None else [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+        seeds = (
+            [None] * self.num_envs
+            if seed is None
+            else [seed + i for i in range(self.num_envs)]
+            if isinstance(seed, int)
+            else list(seed)
+        )
         if len(seeds) != self.num_envs:
             raise ValueError(f"Expected {self.num_envs} seeds, got {len(seeds)}")
         states = None if options is None else options.get("state")
         if states is not None:
             states = np.asarray(states, dtype=np.float64)
             if states.shape != (self.num_envs, self.state_size):
-                raise ValueError(f"Expected physics states of shape ({self.num_envs}, {self.state_size}), got shape {states.shape}")
+                raise ValueError(
+                    f"Expected physics states of shape ({self.num_envs}, {self.state_size}), got shape {states.shape}"
+                )
         obs = [self._reset_one(i, seeds[i], None if states is None else states[i]) for i in range(self.num_envs)]
         return np.stack(obs), {}
 
@@ -261,7 +271,10 @@ def relabel(task: str, physics_states: np.ndarray, actions: np.ndarray) -> np.nd
             f"(qpos, qvel), got shape {physics_states.shape}"
         )
     if actions.shape != (len(physics_states), ACTION_DIM):
-        raise ValueError(f"humenv-{task}: expected actions of shape [{len(physics_states)}, {ACTION_DIM}] (one per state), got shape {actions.shape}")
+        raise ValueError(
+            f"humenv-{task}: expected actions of shape [{len(physics_states)}, {ACTION_DIM}] (one per state), "
+            f"got shape {actions.shape}"
+        )
     data = mujoco.MjData(model)
     rewards = np.empty(len(physics_states))
     for i, (state, action) in enumerate(zip(physics_states, actions)):

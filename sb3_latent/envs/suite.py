@@ -66,7 +66,9 @@ def parse_env_id(id: str) -> tuple[str, str]:
     domain, _, task = name.partition("-")
     known = TASKS.get(domain, humenv.TASKS if domain == humenv.DOMAIN else ())
     if task not in known:
-        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids()} or sb3_latent/humenv-<task>-v0 for a HumEnv task")
+        raise ValueError(
+            f"Unknown env id {id!r}, expected one of {all_env_ids()} or sb3_latent/humenv-<task>-v0 for a HumEnv task"
+        )
     return domain, task
 
 

@@ -160,15 +160,18 @@ def build_actor(obs_dim: int, action_dim: int, z_dim: int, actor_arch: dict[str,
     from sb3_latent.bfm.metamotivo import MetaMotivoModel, MetaMotivoPolicy
 
     if actor_arch.get("kind") != MetaMotivoModel.kind:
-        raise ValueError(f"actor_arch of kind {actor_arch.get('kind')!r}: only {MetaMotivoModel.kind!r} actors are built from an actor_arch")
+        raise ValueError(
+            f"actor_arch of kind {actor_arch.get('kind')!r}: only {MetaMotivoModel.kind!r} actors are built from an actor_arch"
+        )
     return MetaMotivoPolicy(obs_dim, action_dim, z_dim, actor_arch["actor"], actor_arch["norm_obs"])
 
 
 def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, Any]:
     """The architecture of ``bfm``'s actor, as policy kwargs (plain values, saved with the model)."""
     if hasattr(bfm, "actor_arch"):
-        hidden = bfm.actor_arch()["actor"]["hidden_dim"]
-        return {"z_dim": bfm.z_dim, "actor_hidden_dim": hidden, "actor_embedding_dim": hidden // 2, "actor_arch": bfm.actor_arch()}
+        arch = bfm.actor_arch()
+        hidden = arch["actor"]["hidden_dim"]
+        return {"z_dim": bfm.z_dim, "actor_hidden_dim": hidden, "actor_embedding_dim": hidden // 2, "actor_arch": arch}
     return {"z_dim": bfm.z_dim, "actor_hidden_dim": bfm.config.hidden_dim, "actor_embedding_dim": bfm.config.embedding_dim}
 
 
@@ -251,7 +254,12 @@ class ResidualLatentPolicy(BasePolicy):
             self.actor = LatentActor(self.observation_space, self.action_space, self.z_dim)
         else:
             self.actor = BFMActor(
-                self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+                self.observation_space,
+                self.action_space,
+                self.z_dim,
+                self.actor_hidden_dim,
+                self.actor_embedding_dim,
+                self.actor_arch,
             )
         self.critic = self._make_critic()
         self.critic_target = self._make_critic()
@@ -409,13 +417,21 @@ class ZeroShotTD3Policy(TD3Policy):
 
     def make_actor(self, features_extractor: Any = None) -> BFMActor:
         return BFMActor(
-            self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+            self.observation_space,
+            self.action_space,
+            self.z_dim,
+            self.actor_hidden_dim,
+            self.actor_embedding_dim,
+            self.actor_arch,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
-            z_dim=self.z_dim, actor_hidden_dim=self.actor_hidden_dim, actor_embedding_dim=self.actor_embedding_dim, actor_arch=self.actor_arch
+            z_dim=self.z_dim,
+            actor_hidden_dim=self.actor_hidden_dim,
+            actor_embedding_dim=self.actor_embedding_dim,
+            actor_arch=self.actor_arch,
         )
         return data
 

@@ -1,9 +1,10 @@
 """The paper's HumEnv protocol for a Meta Motivo model: zero-shot vs LoLA after 20 episodes
-(6000 env steps, rollouts included), per task, with rliable aggregates.
+(6000 env steps, rollouts included), per task, with rliable aggregates. (Not ``humenv.py``:
+run as a script, that name would shadow the humenv package.)
 
-    python benchmarks/humenv.py --bfm facebook/metamotivo-S-1 --buffer buffer_inference_500000.hdf5
-    python benchmarks/humenv.py --bfm <folder> --buffer <file> --tasks jump-2,headstand --seeds 5
-    python benchmarks/humenv.py --random-model --tasks move-ego-0-2,jump-2 --seeds 1   # plumbing only
+    python benchmarks/humenv_adaptation.py --bfm facebook/metamotivo-S-1 --buffer buffer_inference_500000.hdf5
+    python benchmarks/humenv_adaptation.py --bfm <folder> --buffer <file> --tasks jump-2,headstand --seeds 5
+    python benchmarks/humenv_adaptation.py --random-model --tasks move-ego-0-2,jump-2 --seeds 1   # plumbing only
 
 ``--bfm`` is a Meta Motivo folder (``config.json`` + ``model.safetensors``) or a Hub id;
 ``--buffer`` its inference buffer (Meta Motivo's HDF5, or sb3-latent's ``.safetensors``), of which
@@ -61,7 +62,9 @@ def prepare(args: argparse.Namespace) -> Path:
         if args.buffer is not None:
             model.set_inference_buffer(load_inference_buffer(args.buffer, size=args.buffer_size, seed=0))
         elif model.inference_buffer is None:
-            raise SystemExit(f"--bfm {args.bfm} has no inference buffer: pass --buffer (e.g. data/buffer_inference_500000.hdf5 of the release)")
+            raise SystemExit(
+                f"--bfm {args.bfm} has no inference buffer: pass --buffer (e.g. data/buffer_inference_500000.hdf5 of the release)"
+            )
         else:
             model.set_inference_buffer(model.inference_buffer.subsample(args.buffer_size))
     model.save(args.prepared)
@@ -71,18 +74,28 @@ def prepare(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> None:
     from sb3_latent.envs import humenv
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--bfm", help="a Meta Motivo folder or Hub id (e.g. facebook/metamotivo-S-1)")
     source.add_argument("--random-model", action="store_true", help="an S-1-shaped model with random weights (pipeline check)")
-    parser.add_argument("--buffer", type=Path, default=None, help="the inference buffer (.hdf5 of the release, or .safetensors)")
+    parser.add_argument(
+        "--buffer", type=Path, default=None, help="the inference buffer (.hdf5 of the release, or .safetensors)"
+    )
     parser.add_argument("--buffer-size", type=int, default=100_000, help="rows drawn from it for reward inference")
-    parser.add_argument("--tasks", default=",".join(humenv.STANDARD_TASKS), help="comma-separated HumEnv tasks (default: the 45)")
+    parser.add_argument(
+        "--tasks", default=",".join(humenv.STANDARD_TASKS), help="comma-separated HumEnv tasks (default: the 45)"
+    )
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=20, help="LoLA's budget in episodes of 300 steps")
-    parser.add_argument("--eval-every", type=int, default=None, help="episodes between evaluations (default: zero-shot and the end)")
+    parser.add_argument(
+        "--eval-every", type=int, default=None, help="episodes between evaluations (default: zero-shot and the end)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--prepared", type=Path, default=Path("runs/humenv_bfm"), help="where the model with its buffer rows is written")
+    parser.add_argument(
+        "--prepared", type=Path, default=Path("runs/humenv_bfm"), help="where the model with its buffer rows is written"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/humenv"))
     parser.add_argument("--ray", action="store_true", help="one Ray task per run")
     args = parser.parse_args(argv)
@@ -93,9 +106,25 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--tasks: {unknown} are not HumEnv tasks; expected some of {humenv.TASKS}")
     prepared = prepare(args)
     grid = [
-        "--domain", "humenv", "--bfm", str(prepared), "--algos", "lola", "--tasks", args.tasks, "--seeds", str(args.seeds),
-        "--episodes", str(args.episodes), "--eval-every", str(args.eval_every or args.episodes),
-        "--eval-episodes", str(args.eval_episodes), "--out", str(args.out), *(["--ray"] if args.ray else []),
+        "--domain",
+        "humenv",
+        "--bfm",
+        str(prepared),
+        "--algos",
+        "lola",
+        "--tasks",
+        args.tasks,
+        "--seeds",
+        str(args.seeds),
+        "--episodes",
+        str(args.episodes),
+        "--eval-every",
+        str(args.eval_every or args.episodes),
+        "--eval-episodes",
+        str(args.eval_episodes),
+        "--out",
+        str(args.out),
+        *(["--ray"] if args.ray else []),
     ]
     sys.argv = [str(Path(__file__)), *(argv if argv is not None else sys.argv[1:])]
     adaptation.main(grid)
