@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
         str(args.out),
         *(["--ray"] if args.ray else []),
     ]
-    sys.argv = [str(Path(__file__)), *(argv if argv is not None else sys.argv[1:])]
+    sys.argv = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]  # the command the report records
     adaptation.main(grid)
 
 
