@@ -45,9 +45,9 @@ EPISODE_STEPS = 1000
 
 def episode_steps(task: str) -> int:
     """Env steps of one episode of the task env ``task`` (1000 for DMC, 300 for HumEnv)."""
-    from sb3_latent.envs import humenv, parse_env_id
+    from sb3_latent.envs import humenv
 
-    return humenv.EPISODE_STEPS if parse_env_id(task)[0] == humenv.DOMAIN else EPISODE_STEPS
+    return humenv.EPISODE_STEPS if task.startswith(f"sb3_latent/{humenv.DOMAIN}-") else EPISODE_STEPS
 
 
 def searches_latents(model) -> bool:

@@ -8,8 +8,8 @@ state dict: ``_backward_map``, ``_forward_map``, ``_actor``, ``_obs_normalizer``
 ``_critic`` and ``_discriminator``). There is no "kind" field: a folder is recognised by ``archi``.
 Anything else in the folder (a pickled ``optimizers.pth``) is never read.
 
-The networks here are written from the layout of those files (``shared/metamotivo/FACTS.md`` of
-the project): every observation goes through the frozen normaliser before every network; F and
+The networks here are written from the layout of those files, not from Meta Motivo's code (CC
+BY-NC; it is neither copied nor imported): every observation goes through the frozen normaliser before every network; F and
 the critic are ensembles whose linear weights are stored ``[n, in, out]``; B ends on the sqrt(d)
 sphere; the discriminator takes ``[z, obs]`` (z first).
 """
@@ -290,17 +290,22 @@ class Discriminator(nn.Module):
 class MetaMotivoPolicy(nn.Module):
     """pi(s, z) with its observation normaliser, as one module (what TD3(I) and ReLA-a copy and train).
 
-    :param obs_dim: observation dimension.
-    :param action_dim: action dimension.
-    :param z_dim: latent dimension.
-    :param actor_block: the ``archi.actor`` dict of the config.
-    :param norm_obs: whether observations are normalised.
+    :param normalizer: the observation normaliser (:class:`ObservationNormalizer` or ``nn.Identity``).
+    :param net: the policy network on normalised observations.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, z_dim: int, actor_block: dict[str, Any], norm_obs: bool = True) -> None:
+    def __init__(self, normalizer: nn.Module, net: Actor) -> None:
         super().__init__()
-        self.normalizer: nn.Module = ObservationNormalizer(obs_dim) if norm_obs else nn.Identity()
-        self.net = Actor(obs_dim, action_dim, z_dim, actor_block)
+        self.normalizer, self.net = normalizer, net
+
+    @classmethod
+    def build(
+        cls, obs_dim: int, action_dim: int, z_dim: int, actor_block: dict[str, Any], norm_obs: bool = True
+    ) -> MetaMotivoPolicy:
+        """A fresh policy of the shapes of a config's ``archi.actor`` block (weights to be loaded)."""
+        return cls(
+            ObservationNormalizer(obs_dim) if norm_obs else nn.Identity(), Actor(obs_dim, action_dim, z_dim, actor_block)
+        )
 
     def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.net(self.normalizer(obs), z)
@@ -346,10 +351,7 @@ class MetaMotivoModel(BaseBFM):
             self._critic = ForwardMap(obs_dim, action_dim, z_dim, 1, archi["critic"])
             self._discriminator = Discriminator(obs_dim, z_dim, archi["discriminator"])
         # The policy with its normaliser, sharing the modules above (not registered again).
-        policy = MetaMotivoPolicy.__new__(MetaMotivoPolicy)
-        nn.Module.__init__(policy)
-        policy.normalizer, policy.net = self._obs_normalizer, self._actor
-        object.__setattr__(self, "_policy", policy)
+        object.__setattr__(self, "_policy", MetaMotivoPolicy(self._obs_normalizer, self._actor))
         self.register_buffer("_features_cov_inv", torch.eye(z_dim), persistent=False)
         self._features_cov_ready = False
 

@@ -163,7 +163,7 @@ def build_actor(obs_dim: int, action_dim: int, z_dim: int, actor_arch: dict[str,
         raise ValueError(
             f"actor_arch of kind {actor_arch.get('kind')!r}: only {MetaMotivoModel.kind!r} actors are built from an actor_arch"
         )
-    return MetaMotivoPolicy(obs_dim, action_dim, z_dim, actor_arch["actor"], actor_arch["norm_obs"])
+    return MetaMotivoPolicy.build(obs_dim, action_dim, z_dim, actor_arch["actor"], actor_arch["norm_obs"])
 
 
 def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, Any]:
