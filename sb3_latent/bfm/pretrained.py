@@ -25,7 +25,15 @@ def pretrained_path(name: str) -> Path:
 
 
 def load_pretrained(name: str = "pointmass_maze_fb", device: str | torch.device = "cpu") -> BaseBFM:
-    """Load a shipped model by name, e.g. ``load_pretrained("pointmass_maze_fb")``."""
+    """Load a shipped model by name, e.g. ``load_pretrained("pointmass_maze_fb")``, or a Meta
+    Motivo release from the Hugging Face Hub by its repository id, e.g.
+    ``load_pretrained("facebook/metamotivo-S-1")`` (only its ``config.json`` and
+    ``model.safetensors`` are fetched, into huggingface_hub's cache:
+    :func:`~sb3_latent.bfm.metamotivo.download_metamotivo`)."""
+    if "/" in name:
+        from sb3_latent.bfm.metamotivo import download_metamotivo
+
+        return load_bfm(download_metamotivo(name), device=device)
     return load_bfm(pretrained_path(name), device=device)
 
 
@@ -41,6 +49,11 @@ def bfm_folder(source: str | os.PathLike) -> Path:
 
 def default_pretrained_name(domain: str) -> str:
     """Name of the shipped model used by default for ``domain``'s tasks."""
+    if domain == "humenv":
+        raise ValueError(
+            "no model is shipped for humenv: pass a Meta Motivo folder as bfm=..., or load one from the Hub with "
+            'sb3_latent.bfm.load_pretrained("facebook/metamotivo-S-1")'
+        )
     if domain not in DEFAULT_PRETRAINED:
         raise ValueError(f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead")
     return DEFAULT_PRETRAINED[domain]

@@ -1,5 +1,6 @@
-"""The 19 DMC evaluation tasks as Gymnasium envs, physics snapshot/restore, reward relabelling, and
-tasks from a user's reward (:func:`register_task`, :func:`combine`)."""
+"""The 19 DMC evaluation tasks (and HumEnv's 54, when humenv is installed) as Gymnasium envs,
+physics snapshot/restore, reward relabelling, and tasks from a user's reward (:func:`register_task`,
+:func:`combine`)."""
 
 import warnings
 
@@ -12,11 +13,13 @@ with warnings.catch_warnings():
     from sb3_latent.envs.custom import combine, register_task
     from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
     from sb3_latent.envs.relabel import relabel
+    from sb3_latent.envs import humenv
     from sb3_latent.envs.suite import (
         EPISODE_STEPS,
         TASKS,
         all_env_ids,
         env_id,
+        humenv_env_ids,
         make_physics_env,
         parse_env_id,
         task_names,
@@ -30,6 +33,7 @@ __all__ = [
     "DMCVectorEnv",
     "all_env_ids",
     "combine",
+    "humenv_env_ids",
     "env_id",
     "flatten_observation",
     "make_physics_env",
@@ -43,16 +47,26 @@ __all__ = [
 
 def register_envs() -> None:
     """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks and the registered ones
-    (``gym.make`` and ``gym.make_vec``), and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
+    (``gym.make`` and ``gym.make_vec``), ``sb3_latent/humenv-<task>-v0`` for HumEnv's 54 when humenv
+    is installed, and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
     (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
     any other with ``gym.make(id, bfm=path)``)."""
     # Imported here: the latent env itself imports this package.
     from sb3_latent.latent_env import latent_env_id
 
-    for domain in TASKS:
+    domains = [*TASKS, humenv.DOMAIN] if humenv.available() else list(TASKS)
+    for domain in domains:
         for task in task_names(domain):
             id = env_id(domain, task)
-            if id not in gym.registry:
+            if id not in gym.registry and domain == humenv.DOMAIN:
+                gym.register(
+                    id=id,
+                    entry_point="sb3_latent.envs.humenv:HumEnvTaskEnv",
+                    vector_entry_point="sb3_latent.envs.humenv:HumEnvVectorEnv",
+                    max_episode_steps=humenv.EPISODE_STEPS,
+                    kwargs={"task": task},
+                )
+            elif id not in gym.registry:
                 gym.register(
                     id=id,
                     entry_point="sb3_latent.envs.dmc_env:DMCTaskEnv",

@@ -11,7 +11,7 @@ from dm_control.rl import control
 from dm_control.suite import cheetah, common, quadruped, walker
 from dm_control.utils import rewards
 
-from sb3_latent.envs import pointmass
+from sb3_latent.envs import humenv, pointmass
 
 EPISODE_STEPS = 1000
 
@@ -43,28 +43,40 @@ def env_id(domain: str, task: str) -> str:
 
 
 def all_env_ids() -> list[str]:
-    """The ids of all 19 tasks."""
+    """The ids of all 19 DMC tasks (the HumEnv ids: :func:`humenv_env_ids`)."""
     return [env_id(domain, task) for domain, tasks in TASKS.items() for task in tasks]
+
+
+def humenv_env_ids() -> list[str]:
+    """The ids of the 54 HumEnv tasks (registered when humenv is installed)."""
+    return [env_id(humenv.DOMAIN, task) for task in humenv.TASKS]
 
 
 def parse_env_id(id: str) -> tuple[str, str]:
     """
     Inverse of :func:`env_id`.
 
-    :param id: an id such as ``sb3_latent/cheetah-run_backward-v0``
+    :param id: an id such as ``sb3_latent/cheetah-run_backward-v0`` or ``sb3_latent/humenv-jump-2-v0``
     :return: ``(domain, task)``
     """
     prefix, suffix = f"{_NAMESPACE}/", f"-{_VERSION}"
     name = id[len(prefix) : -len(suffix)] if id.startswith(prefix) and id.endswith(suffix) else ""
     domain, _, task = name.partition("-")
-    if domain not in TASKS or task not in task_names(domain):
+    if (domain not in TASKS and domain != humenv.DOMAIN) or task not in task_names(domain):
         registered = [env_id(d, t) for d, tasks in REGISTERED_TASKS.items() for t in tasks]
-        raise ValueError(f"Unknown env id {id!r}, expected one of {all_env_ids() + registered}{_REGISTER_HINT}")
+        raise ValueError(
+            f"Unknown env id {id!r}, expected one of {all_env_ids() + registered} or sb3_latent/humenv-<task>-v0 "
+            f"for a HumEnv task{_REGISTER_HINT}"
+        )
     return domain, task
 
 
 def task_names(domain: str) -> tuple[str, ...]:
-    """The tasks of a domain: its built-in ones (:data:`TASKS`), then those registered in this process."""
+    """The tasks of a domain: its built-in ones (:data:`TASKS`, or HumEnv's 54), then those registered in this process."""
+    if domain == humenv.DOMAIN:
+        return humenv.TASKS
+    if domain not in TASKS:
+        raise ValueError(f"Unknown domain {domain!r}, expected one of {(*TASKS, humenv.DOMAIN)}")
     return TASKS[domain] + tuple(REGISTERED_TASKS[domain])
 
 
@@ -76,8 +88,6 @@ _REGISTER_HINT = (
 
 
 def _check_task(domain: str, task: str) -> None:
-    if domain not in TASKS:
-        raise ValueError(f"Unknown domain {domain!r}, expected one of {tuple(TASKS)}")
     if task not in task_names(domain):
         raise ValueError(f"Unknown {domain} task {task!r}, expected one of {task_names(domain)}{_REGISTER_HINT}")
 
@@ -248,6 +258,8 @@ def make_physics_env(
         a registered pointmass task takes ``start`` only)
     :return: the environment
     """
+    if domain not in TASKS:
+        raise ValueError(f"{domain!r} is not a DMC domain: expected one of {tuple(TASKS)}")
     _check_task(domain, task)
     if task_kwargs and domain != "pointmass_maze":
         raise TypeError(f"{domain} tasks take no extra arguments, got {sorted(task_kwargs)}")
