@@ -15,15 +15,27 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, load_bfm
-from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, pretrained_path
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs import DMCTaskEnv, env_id, parse_env_id
+from sb3_latent.envs import TASKS, DMCTaskEnv, env_id, parse_env_id
 
 
 def latent_env_id(domain: str, task: str) -> str:
     """The id of a task's latent env, e.g. ``sb3_latent/pointmass_maze-reach_top_left-latent-v0``."""
     return env_id(domain, task).removesuffix("-v0") + "-latent-v0"
+
+
+def register_latent_envs() -> None:
+    """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks:
+    :class:`BFMLatentEnv` on the shipped model of the domain by default, any other with
+    ``gym.make(id, bfm=path)``."""
+    for domain, tasks in TASKS.items():
+        for task in tasks:
+            latent_id = latent_env_id(domain, task)
+            if latent_id not in gym.registry:
+                # No step limit here: the wrapped task env truncates its episodes itself.
+                gym.register(id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)})
 
 
 def _task_env_id(task_env: gym.Env) -> str:
@@ -81,15 +93,9 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         self.task_env = gym.make(task_env) if isinstance(task_env, str) else task_env
         self.task_id = _task_env_id(self.task_env)
         domain, _ = parse_env_id(self.task_id)
-        if bfm is None:
-            bfm = pretrained_path(default_pretrained_name(domain))
+        bfm, source = resolve_bfm(bfm, domain)
         #: The checkpoint folder the BFM was loaded from (``None`` for a BFM passed as an object).
-        self.bfm_path: str | None = None
-        if isinstance(bfm, (str, os.PathLike)):
-            self.bfm_path = str(bfm_folder(bfm).resolve())
-            bfm = load_bfm(self.bfm_path)
-        if not isinstance(bfm, BaseBFM):
-            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
+        self.bfm_path: str | None = None if source is None else str(bfm_folder(source).resolve())
         self.bfm = bfm
         source = self.bfm_path or type(bfm).__name__
         bfm.check_domain(self.task_id, domain, source=source)

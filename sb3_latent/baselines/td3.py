@@ -25,8 +25,10 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_latent.arguments import check_argument_types
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.rela.policies import SCRATCH_CRITIC_ARCH, ZeroShotTD3Policy
-from sb3_latent.rela.rela import BFMArg, BFMAdaptationMixin, ReLA, split_env
+from sb3_latent.baselines.policies import ZeroShotTD3Policy
+from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
+from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH
+from sb3_latent.rela import ReLA
 
 #: The paper's warm start length (appendix, "Hyperparameters").
 PAPER_WARM_START_STEPS = 5000
@@ -37,7 +39,7 @@ class TD3Init(BFMAdaptationMixin, TD3):
     target actor start as the zero-shot policy pi_{z_r} with all weights trainable; the critic
     (2x1024 by default, ``policy_kwargs={"net_arch": ...}``) is trained from scratch.
 
-    :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.rela.policies.ZeroShotTD3Policy`).
+    :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.baselines.policies.ZeroShotTD3Policy`).
     :param env: task env / id / VecEnv, or a BFMLatentEnv / latent id (its task env is used).
     :param bfm: the frozen BFM (model, checkpoint folder, shipped model's name, or None for the latent env's or the default shipped one).
     :param warm_start_steps: steps collected by the frozen initial policy before any update

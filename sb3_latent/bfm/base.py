@@ -36,7 +36,7 @@ from safetensors.torch import load_file as load_torch_file
 from safetensors.torch import save_file as save_torch_file
 from torch import nn
 
-from sb3_latent.bfm.nn import ActorNetwork, ForwardNetwork, project_to_sphere
+from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.version import __version__
 
 #: Bumped whenever the checkpoint layout changes incompatibly.
@@ -112,8 +112,6 @@ class BaseBFM(nn.Module, abc.ABC):
 
     kind: ClassVar[str]
     config_class: ClassVar[type]
-    #: The latent-conditioned policy network pi(s, z) (every model has one).
-    actor: ActorNetwork
 
     def __init__(self, obs_dim: int, action_dim: int, config: Any, domain: str | None = None, preset: str | None = None):
         super().__init__()
@@ -194,28 +192,6 @@ class BaseBFM(nn.Module, abc.ABC):
     def reward_weights(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         """w_r, the reward regressed on the features at their own scale, shape ``[z_dim]``."""
 
-    @property
-    @abc.abstractmethod
-    def successor_network(self) -> ForwardNetwork:
-        """The network behind :meth:`successor_features` (F for FB, psi for HILP and PSM)."""
-
-    # -- the state-only parts of pi_z and psi (cached per state by ReLA's replay buffer) ---
-    # With frozen weights, what pi_z(s) computes before z enters, and what psi(s, a, z) computes
-    # before a enters for a fixed z, are functions of s alone (paper architecture: separate
-    # (s, z) and (s, a) towers). ReLA evaluates both at the same replayed states at every
-    # update; storing them once per state removes about half of that work, same maths.
-    def act_observation_part(self, obs: TensorLike) -> torch.Tensor:
-        """The z-independent part of ``act(obs, z)``, ``[batch, k]``."""
-        return self.actor.observation_part(self._obs(obs))
-
-    def act_from_observation_part(self, observation_part: torch.Tensor, z: TensorLike) -> torch.Tensor:
-        """``act(obs, z, deterministic=True)`` from ``act_observation_part(obs)``; ``z`` is ``[d]`` or ``[batch, d]``."""
-        return self.actor.forward_from_observation_part(observation_part, self._z(z, len(observation_part)))
-
-    def successor_latent_part(self, obs: TensorLike, z: TensorLike) -> torch.Tensor:
-        """The action-independent part of ``successor_features(obs, a, z)``, ``[heads, batch, k]``."""
-        return self.successor_network.latent_part(*self._obs_and_z(obs, z))
-
     def infer_z(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         """Zero-shot latent z_r = project(w_r) (paper Section 2)."""
         return self.project_z(self.reward_weights(next_obs, reward))
@@ -231,26 +207,14 @@ class BaseBFM(nn.Module, abc.ABC):
 
     def q_value(self, obs: TensorLike, action: TensorLike, z: TensorLike, reward_weights: TensorLike) -> torch.Tensor:
         """``psi(s, a, z)^T w_r``, shape ``[batch]``: the model's estimate of Q^{pi_z}_r (uses w_r,
-        never z_r). ``reward_weights`` is one ``[d]`` vector for the batch. psi is the mean of
-        the successor network's heads, as :meth:`successor_features` of every model here
-        returns it (a model that defines psi otherwise must override this too), and the dot
-        product is taken inside the network's output layer
-        (:meth:`~sb3_latent.bfm.nn.ForwardNetwork.value`): same number, fewer FLOPs."""
-        obs, z = self._obs_and_z(obs, z)
-        return self.successor_network.value(obs, self._action(action, len(obs)), z, self._reward_weights(reward_weights)).mean(0).squeeze(-1)
+        never z_r). ``reward_weights`` is one ``[d]`` vector for the batch."""
+        return self.successor_features(obs, action, z) @ self._reward_weights(reward_weights)
 
     def _reward_weights(self, reward_weights: TensorLike) -> torch.Tensor:
         w = self._as_tensor(reward_weights)
         if w.shape != (self.z_dim,):
             raise ValueError(f"reward_weights has shape {tuple(w.shape)}: expected one vector of shape ({self.z_dim},) for the batch")
         return w
-
-    def q_value_from_latent_part(
-        self, latent_part: torch.Tensor, obs: TensorLike, action: TensorLike, reward_weights: TensorLike
-    ) -> torch.Tensor:
-        """``q_value(obs, action, z, reward_weights)`` from ``successor_latent_part(obs, z)``, shape ``[batch]``."""
-        network, obs = self.successor_network, self._obs(obs)
-        return network.value_from_latent_part(latent_part, obs, self._action(action, len(obs)), self._reward_weights(reward_weights)).mean(0).squeeze(-1)
 
     def set_inference_buffer(self, buffer: InferenceBuffer) -> None:
         """Attach the states used for reward inference (kept in the checkpoint)."""

@@ -12,10 +12,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, TensorLike, register_bfm
+from sb3_latent.bfm.base import TensorLike, register_bfm
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
+from sb3_latent.bfm.two_tower import TwoTowerBFM
 
 
 @dataclasses.dataclass
@@ -94,7 +95,7 @@ class FBConfig:
 
 
 @register_bfm
-class FBModel(BaseBFM):
+class FBModel(TwoTowerBFM):
     """The frozen FB model: F (twin heads), B and the actor pi(s, z).
 
     For the shared BFM contract: ``successor_features`` is F (mean of the twin heads);
@@ -116,17 +117,6 @@ class FBModel(BaseBFM):
     @property
     def successor_network(self) -> ForwardNetwork:
         return self.forward_net
-
-    def act(self, obs: TensorLike, z: TensorLike, deterministic: bool = True) -> torch.Tensor:
-        action = self.actor(*self._obs_and_z(obs, z))
-        if deterministic:
-            return action
-        noise = (torch.randn_like(action) * self.config.actor_noise).clamp(-self.config.actor_noise_clip, self.config.actor_noise_clip)
-        return (action + noise).clamp(-1.0, 1.0)
-
-    def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
-        obs, z = self._obs_and_z(obs, z)
-        return self.forward_net(obs, self._action(action, len(obs)), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
         return self.backward_net(self._obs(obs)) @ self.backward_cov_inv

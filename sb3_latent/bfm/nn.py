@@ -112,9 +112,9 @@ class ForwardNetwork(nn.Module):
 
     def value(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor, reward_weights: torch.Tensor) -> torch.Tensor:
         """``forward(obs, action, z) @ reward_weights``, shape ``[num_heads, batch, 1]``, with the
-        output layer contracted with ``reward_weights`` first (:meth:`_value_output`)."""
+        output layer contracted with ``reward_weights`` first (:meth:`value_output`)."""
         hidden = self.head[1](self.head[0](self.embed(obs, action, z)))
-        return self._value_output(hidden, reward_weights)
+        return self.value_output(hidden, reward_weights)
 
     def embed(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """The two towers' embeddings side by side, the head's input: ``[num_heads, batch, 2 * embedding]``."""
@@ -122,31 +122,14 @@ class ForwardNetwork(nn.Module):
         sz = self.embed_sz(torch.cat([obs, project_to_sphere(z)], dim=-1))
         return torch.cat([sa, sz], dim=-1)
 
-    def _value_output(self, hidden: torch.Tensor, reward_weights: torch.Tensor) -> torch.Tensor:
-        """The output layer followed by the dot product with ``w``: (h W + b)^T w = h (W w) + b^T w.
+    def value_output(self, hidden: torch.Tensor, reward_weights: torch.Tensor) -> torch.Tensor:
+        """The output layer applied to the head's ``hidden`` activations, followed by the dot
+        product with ``w``: (h W + b)^T w = h (W w) + b^T w.
         The same number (up to rounding) as ``head[2](hidden) @ w``, but the [hidden, d] matmul
         becomes a [hidden, 1] one, forward and backward (ReLA's base critic, LoLA's bootstrap)."""
         last = self.head[2]
         w = reward_weights.reshape(-1, 1)
         return torch.baddbmm(last.bias @ w, hidden, last.weight @ w)
-
-    def latent_part(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The part of the head's first pre-activation that does not depend on the action:
-        ``W_sz embed_sz(s, z) + b``, shape ``[num_heads, batch, hidden]``. With a frozen
-        network and a fixed z it is a function of s alone, which a replay buffer can store
-        once per state (ReLA's psi(s', ., z_r)); :meth:`value_from_latent_part` finishes F^T w."""
-        first = self.head[0]
-        sz = self.embed_sz(torch.cat([obs, project_to_sphere(z)], dim=-1))
-        return torch.baddbmm(first.bias, sz, first.weight[:, sz.shape[-1] :])
-
-    def value_from_latent_part(
-        self, latent_part: torch.Tensor, obs: torch.Tensor, action: torch.Tensor, reward_weights: torch.Tensor
-    ) -> torch.Tensor:
-        """``value(obs, action, z, reward_weights)`` given ``latent_part(obs, z)`` (equal up to
-        rounding), ``[num_heads, batch, 1]``: only the action side and the rest of the head are evaluated."""
-        sa = self.embed_sa(torch.cat([obs, action], dim=-1))
-        hidden = F.relu(torch.baddbmm(latent_part, sa, self.head[0].weight[:, : sa.shape[-1]]))
-        return self._value_output(hidden, reward_weights)
 
 
 class ActorNetwork(nn.Module):
@@ -162,30 +145,6 @@ class ActorNetwork(nn.Module):
         z = project_to_sphere(z)
         h = torch.cat([self.embed_s(obs), self.embed_sz(torch.cat([obs, z], dim=-1))], dim=-1)
         return torch.tanh(self.head(h))
-
-    def observation_part(self, obs: torch.Tensor) -> torch.Tensor:
-        """What of ``forward(obs, z)`` does not depend on z, shape ``[batch, 2 * hidden]``: the
-        observation's share of the z-tower's first pre-activation and of the head's first
-        pre-activation (through the s-tower). With frozen weights it is a function of s alone,
-        which a replay buffer can store once per state (ReLA's pi_z(s')); z then costs only the
-        rest of the z-tower and of the head (:meth:`forward_from_observation_part`)."""
-        sz_first, head_first = self.embed_sz[0], self.head[0]
-        sz_pre = F.linear(obs, sz_first.weight[:, : obs.shape[-1]], sz_first.bias)
-        s = self.embed_s(obs)
-        head_pre = F.linear(s, head_first.weight[:, : s.shape[-1]], head_first.bias)
-        return torch.cat([sz_pre, head_pre], dim=-1)
-
-    def forward_from_observation_part(self, observation_part: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """``forward(obs, z)`` given ``observation_part(obs)`` (equal up to rounding); ``z`` is
-        ``[d]`` (one latent for the batch) or ``[batch, d]``."""
-        sz_first, head_first = self.embed_sz[0], self.head[0]
-        sz_pre, head_pre = observation_part.chunk(2, dim=-1)
-        obs_dim = sz_first.in_features - z.shape[-1]
-        sz = sz_pre + F.linear(project_to_sphere(z), sz_first.weight[:, obs_dim:])
-        for layer in list(self.embed_sz)[1:]:  # not embed_sz[1:], which builds a new Sequential per call
-            sz = layer(sz)
-        hidden = F.relu(head_pre + F.linear(sz, head_first.weight[:, head_first.in_features - sz.shape[-1] :]))
-        return torch.tanh(self.head[2](hidden))
 
 
 class FeatureNetwork(nn.Module):

@@ -46,6 +46,30 @@ def default_pretrained_name(domain: str) -> str:
     return DEFAULT_PRETRAINED[domain]
 
 
+def resolve_bfm(bfm: BaseBFM | str | os.PathLike | None, domain: str | None = None) -> tuple[BaseBFM, str | None]:
+    """The frozen model that a ``bfm`` argument names, and the source to record for reloading it.
+
+    :param bfm: a model (returned as is, source ``None``), a checkpoint folder (source: its
+        absolute path), a shipped model's name (source: the name), or ``None``: the default
+        shipped model of ``domain`` (source: its name).
+    :param domain: the task's domain, needed when ``bfm`` is ``None``.
+    """
+    if isinstance(bfm, BaseBFM):
+        return bfm, None
+    if isinstance(bfm, (str, os.PathLike)):
+        folder = bfm_folder(bfm)
+        # A shipped model (bfm_folder found it by name) is recorded by name, a folder by its
+        # absolute path: a recorded source then works from any working directory.
+        source = str(bfm) if folder != Path(bfm) else str(folder.resolve())
+        return load_bfm(folder), source
+    if bfm is None:
+        if domain is None:
+            raise ValueError("bfm=None needs the task's domain to pick the shipped model")
+        name = default_pretrained_name(domain)
+        return load_pretrained(name), name
+    raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
+
+
 def export_model(checkpoint: str | Path, out: str | Path) -> Path:
     """Copy a training checkpoint as a frozen model: the validated model and its inference
     buffer, without the trainer's state (targets, optimisers) that only resuming needs."""

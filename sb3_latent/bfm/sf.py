@@ -18,10 +18,11 @@ from typing import ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, TensorLike
+from sb3_latent.bfm.base import TensorLike
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
+from sb3_latent.bfm.two_tower import TwoTowerBFM
 
 
 @dataclasses.dataclass
@@ -75,7 +76,7 @@ class SFConfig:
     PRESETS: ClassVar[tuple[str, ...]] = ("cpu", "paper")
 
 
-class SFModel(BaseBFM):
+class SFModel(TwoTowerBFM):
     """A frozen successor-feature BFM: the feature map phi, twin successor features psi and the
     actor pi(s, z) (paper appendix: psi has FB's F architecture, the actor FB's policy one).
 
@@ -99,17 +100,6 @@ class SFModel(BaseBFM):
     @property
     def successor_network(self) -> ForwardNetwork:
         return self.sf_net
-
-    def act(self, obs: TensorLike, z: TensorLike, deterministic: bool = True) -> torch.Tensor:
-        action = self.actor(*self._obs_and_z(obs, z))
-        if deterministic:
-            return action
-        noise = (torch.randn_like(action) * self.config.actor_noise).clamp(-self.config.actor_noise_clip, self.config.actor_noise_clip)
-        return (action + noise).clamp(-1.0, 1.0)
-
-    def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
-        obs, z = self._obs_and_z(obs, z)
-        return self.sf_net(obs, self._action(action, len(obs)), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
         return self.feature_net(self._obs(obs))

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.envs import parse_env_id, relabel
 
 
 def _env_id(env: str | gym.Env) -> str:
@@ -22,8 +23,6 @@ def _env_id(env: str | gym.Env) -> str:
 def task_reward_weights(bfm: BaseBFM, env: str | gym.Env) -> torch.Tensor:
     """w_r for a task: its reward, relabelled over the model's inference buffer, regressed on
     the features (no env interaction). ``env`` is a task env or its id."""
-    from sb3_latent.envs import parse_env_id, relabel
-
     buffer = bfm.inference_buffer
     if buffer is None:
         raise ValueError("this BFM has no inference buffer: attach one with set_inference_buffer() before inferring z")

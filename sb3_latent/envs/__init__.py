@@ -29,13 +29,8 @@ __all__ = [
 
 
 def register_envs() -> None:
-    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks (``gym.make`` and ``gym.make_vec``),
-    and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
-    (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
-    any other with ``gym.make(id, bfm=path)``)."""
-    # Imported here: the latent env itself imports this package.
-    from sb3_latent.latent_env import latent_env_id
-
+    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks (``gym.make`` and ``gym.make_vec``);
+    their latent envs are registered by :func:`sb3_latent.latent_env.register_latent_envs`."""
     for domain, tasks in TASKS.items():
         for task in tasks:
             id = env_id(domain, task)
@@ -47,7 +42,3 @@ def register_envs() -> None:
                     max_episode_steps=EPISODE_STEPS,
                     kwargs={"domain": domain, "task": task},
                 )
-            latent_id = latent_env_id(domain, task)
-            if latent_id not in gym.registry:
-                # No step limit here: the wrapped task env truncates its episodes itself.
-                gym.register(id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": id})

@@ -1,14 +1,6 @@
 """ReLA: Residual Latent Adaptation (paper Section 3.1), a subclass of SB3's TD3."""
 
-from sb3_latent.rela.policies import BFMActor, LatentActor, ResidualLatentPolicy, ZeroShotTD3Policy
-from sb3_latent.rela.rela import BFMAdaptationMixin, ReLA, split_env
+from sb3_latent.rela.policies import LatentActor, ResidualLatentPolicy
+from sb3_latent.rela.rela import ReLA
 
-__all__ = [
-    "BFMActor",
-    "BFMAdaptationMixin",
-    "LatentActor",
-    "ReLA",
-    "ResidualLatentPolicy",
-    "ZeroShotTD3Policy",
-    "split_env",
-]
+__all__ = ["LatentActor", "ReLA", "ResidualLatentPolicy"]

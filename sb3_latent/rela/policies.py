@@ -1,4 +1,4 @@
-"""Policies of ReLA and of the action-space baselines.
+"""ReLA's policy: the latent actor pi_z and the residual critic, with ReLA's equations as methods.
 
 The frozen BFM is never a submodule of these policies: it is attached with :meth:`set_bfm`
 after construction, so neither the policy's ``state_dict`` (what ``save`` writes) nor
@@ -14,43 +14,23 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
-from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
-from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.bfm.nn import ActorNetwork, SoftUpdate, project_to_sphere
+from sb3_latent.bfm.nn import SoftUpdate, project_to_sphere
+from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH, BFMActor, attach_bfm, attached_bfm, default_optimizer_kwargs
+from sb3_latent.rela.state_parts import (
+    actor_from_observation_part,
+    actor_observation_part,
+    has_state_parts,
+    successor_latent_part,
+    value_from_latent_part,
+)
 
 #: Residual critic of ReLA (paper appendix, "Algorithm Implementation": 2 layers of 64).
 RESIDUAL_CRITIC_ARCH = [64, 64]
-#: Critic trained from scratch (no-R, TD3 baselines): 2 layers of 1024.
-SCRATCH_CRITIC_ARCH = [1024, 1024]
 ADAPT_MODES = ("z", "actor")
-
-
-def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
-    """Adam's fused kernel unless other arguments are given, as the BFM trainers use: the same
-    update as SB3's default per-tensor loop, in one kernel per parameter group (measured side
-    by side in ``benchmarks/fps.py``)."""
-    if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
-        return {"fused": True}
-    return optimizer_kwargs
-
-
-def _attach_bfm(module: nn.Module, bfm: BaseBFM) -> None:
-    """Keep a reference to ``bfm`` on ``module`` without registering it as a submodule."""
-    object.__setattr__(module, "_bfm", bfm)
-
-
-def _attached_bfm(module: nn.Module) -> BaseBFM:
-    bfm = module.__dict__.get("_bfm")
-    if bfm is None:
-        raise RuntimeError(
-            f"{type(module).__name__} has no BFM attached: call set_bfm(bfm) first "
-            "(the algorithm does it; a policy loaded on its own needs it too)"
-        )
-    return bfm
 
 
 class LatentActor(BasePolicy):
@@ -75,14 +55,14 @@ class LatentActor(BasePolicy):
         return data
 
     def set_bfm(self, bfm: BaseBFM) -> None:
-        _attach_bfm(self, bfm)
+        attach_bfm(self, bfm)
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
-        return _attached_bfm(self).act(obs.float(), self.z, deterministic=True)
+        return attached_bfm(self).act(obs.float(), self.z, deterministic=True)
 
     def forward_from_observation_part(self, observation_part: th.Tensor) -> th.Tensor:
-        """``forward(obs)`` from the BFM's ``act_observation_part(obs)`` (stored by ReLA's buffer)."""
-        return _attached_bfm(self).act_from_observation_part(observation_part, self.z)
+        """``forward(obs)`` from the stored :func:`~sb3_latent.rela.state_parts.actor_observation_part` of ``obs``."""
+        return actor_from_observation_part(attached_bfm(self).actor, observation_part, self.z)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         return self(observation)
@@ -96,72 +76,22 @@ class LatentActor(BasePolicy):
             self.z.copy_(project_to_sphere(self.z))
 
 
-class BFMActor(BasePolicy):
-    """A trainable copy of the BFM actor network with its latent z fixed (a buffer).
-
-    Initialised by :meth:`copy_from` with the BFM actor's weights and z = z_r, it starts as
-    the zero-shot policy pi_{z_r}; every weight of the network is then trained (TD3(I),
-    warm-start TD3, ReLA-a: search space "a" of paper Table 5).
-
-    :param observation_space: observation space of the task env.
-    :param action_space: action space of the task env.
-    :param z_dim: latent dimension d of the BFM.
-    :param hidden_dim: hidden width of the BFM actor.
-    :param embedding_dim: embedding width of the BFM actor.
-    """
-
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, z_dim: int, hidden_dim: int, embedding_dim: int) -> None:
-        super().__init__(observation_space, action_space, squash_output=True)
-        self.z_dim, self.hidden_dim, self.embedding_dim = z_dim, hidden_dim, embedding_dim
-        obs_dim = spaces.flatdim(observation_space)
-        self.net = ActorNetwork(obs_dim, get_action_dim(action_space), z_dim, hidden_dim, embedding_dim)
-        self.register_buffer("z", th.zeros(z_dim))
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        data.update(z_dim=self.z_dim, hidden_dim=self.hidden_dim, embedding_dim=self.embedding_dim)
-        return data
-
-    def copy_from(self, bfm: BaseBFM, z: th.Tensor) -> None:
-        """Load the BFM actor's weights and fix the latent to ``z`` (on the sqrt(d) sphere)."""
-        self.net.load_state_dict(bfm.actor.state_dict())
-        with th.no_grad():
-            self.z.copy_(z)
-
-    def forward(self, obs: th.Tensor) -> th.Tensor:
-        obs = obs.float()
-        return self.net(obs, self.z.expand(obs.shape[0], -1))
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self(observation)
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return list(self.net.parameters())
-
-    def after_step(self) -> None:
-        """Nothing to do: the weights are unconstrained."""
-
-
-def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, int]:
-    """The architecture of ``bfm``'s actor, as policy kwargs (plain ints, saved with the model)."""
-    return {"z_dim": bfm.z_dim, "actor_hidden_dim": bfm.config.hidden_dim, "actor_embedding_dim": bfm.config.embedding_dim}
-
-
 class ResidualLatentPolicy(BasePolicy):
     """ReLA's policy: an actor on the BFM's policy space and the residual critic.
 
     Critic (paper eq. (3)): Q(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a; theta), k = 1, 2,
     where the base term uses the frozen successor features at the zero-shot latent z_r and the
-    reward weights w_r (README.md, "Two vectors": w_r, not z_r), and Q_res is a small twin
-    MLP with target copies. With ``residual_critic=False`` (no-R) the critic is a plain twin
-    TD3 critic trained from scratch and :meth:`base_q` is not used.
+    reward weights w_r (not z_r), and Q_res is a small twin MLP with target copies. With
+    ``residual_critic=False`` (no-R) the critic is a plain twin TD3 critic trained from scratch
+    and :meth:`base_q` is not used. ReLA's equations are methods: :meth:`q_values`,
+    :meth:`td_target`, :meth:`actor_objective`.
 
     :param observation_space: observation space of the task env.
     :param action_space: action space of the task env.
     :param lr_schedule: learning-rate schedule of both optimisers.
     :param z_dim: latent dimension d of the BFM.
-    :param actor_hidden_dim: hidden width of the BFM actor (used by ``adapt="actor"``).
-    :param actor_embedding_dim: embedding width of the BFM actor (used by ``adapt="actor"``).
+    :param actor_hidden_dim: hidden width of the BFM actor (needed by ``adapt="actor"`` only).
+    :param actor_embedding_dim: embedding width of the BFM actor (needed by ``adapt="actor"`` only).
     :param adapt: ``"z"``: search the latent z through the frozen BFM actor (ReLA);
         ``"actor"``: train all weights of a copy of the BFM actor (ReLA-a).
     :param residual_critic: frozen psi^T w_r plus a residual MLP (True) or a critic from
@@ -187,8 +117,8 @@ class ResidualLatentPolicy(BasePolicy):
         action_space: spaces.Box,
         lr_schedule: Schedule,
         z_dim: int,
-        actor_hidden_dim: int,
-        actor_embedding_dim: int,
+        actor_hidden_dim: int | None = None,
+        actor_embedding_dim: int | None = None,
         adapt: str = "z",
         residual_critic: bool = True,
         critic_arch: list[int] | None = None,
@@ -276,13 +206,13 @@ class ResidualLatentPolicy(BasePolicy):
         """Attach the frozen BFM (not a submodule: its weights stay out of the state_dict)."""
         if bfm.z_dim != self.z_dim:
             raise ValueError(f"the BFM has z_dim {bfm.z_dim} but this policy was built for z_dim {self.z_dim}")
-        _attach_bfm(self, bfm)
+        attach_bfm(self, bfm)
         if isinstance(self.actor, LatentActor):
             self.actor.set_bfm(bfm)
 
     @property
     def bfm(self) -> BaseBFM:
-        return _attached_bfm(self)
+        return attached_bfm(self)
 
     def init_adaptation(self, z_r: th.Tensor, w_r: th.Tensor, z_init: th.Tensor) -> None:
         """Set the task vectors and the starting latent ``z_init`` (on the sphere: z_r, or a
@@ -297,8 +227,10 @@ class ResidualLatentPolicy(BasePolicy):
         else:
             self.actor.copy_from(self.bfm, z_init)
 
+    # -- ReLA's equations ------------------------------------------------------------------
     def base_q(self, obs: th.Tensor, action: th.Tensor, successor_part: th.Tensor | None = None) -> th.Tensor:
-        """The frozen base critic psi(s, a, z_r)^T w_r (paper eq. (3)), shape ``[n, 1]``.
+        """The frozen base critic psi(s, a, z_r)^T w_r (paper eq. (3), ``eq:residual_decomposition``,
+        with the reward weights w_r at regression scale in place of z_r), shape ``[n, 1]``.
 
         :param successor_part: the stored ``"successor"`` part of ``obs`` from
             :meth:`next_state_parts`, if at hand (same value, less work).
@@ -306,20 +238,99 @@ class ResidualLatentPolicy(BasePolicy):
         if successor_part is None:
             value = self.bfm.q_value(obs.float(), action, self.z_r, self.w_r)
         else:
-            value = self.bfm.q_value_from_latent_part(successor_part.transpose(0, 1), obs.float(), action, self.w_r)
+            network = self.bfm.successor_network  # type: ignore[attr-defined]  (has_state_parts(bfm))
+            value = value_from_latent_part(network, successor_part.transpose(0, 1), obs.float(), action, self.w_r).mean(0).squeeze(-1)
         return value.unsqueeze(-1)
 
     def next_state_parts(self, obs: th.Tensor) -> dict[str, th.Tensor]:
         """The parts of pi_z(s) and psi(s, ., z_r) that depend on s alone while the BFM is
-        frozen, rows first, for ReLA's buffer to store once per next state:
-        ``"actor"`` (with ``adapt="z"``: the weights are frozen, only z moves) and
-        ``"successor"`` (with the residual critic; ``[n, heads, k]``)."""
-        parts = {}
+        frozen (:mod:`sb3_latent.rela.state_parts`), rows first, for ReLA's buffer to store once
+        per next state: ``"actor"`` (with ``adapt="z"``: the weights are frozen, only z moves)
+        and ``"successor"`` (with the residual critic; ``[n, heads, k]``). Empty for a BFM
+        without such parts."""
+        bfm, parts = self.bfm, {}
+        if not has_state_parts(bfm):
+            return parts
+        obs = obs.float()
         if isinstance(self.actor, LatentActor):
-            parts["actor"] = self.bfm.act_observation_part(obs.float())
+            parts["actor"] = actor_observation_part(bfm.actor, obs)  # type: ignore[attr-defined]
         if self.residual_critic:
-            parts["successor"] = self.bfm.successor_latent_part(obs.float(), self.z_r).transpose(0, 1)
+            z_r = self.z_r.expand(obs.shape[0], -1)
+            parts["successor"] = successor_latent_part(bfm.successor_network, obs, z_r).transpose(0, 1)  # type: ignore[attr-defined]
         return parts
+
+    def q_values(self, obs: th.Tensor, actions: th.Tensor, base_values: th.Tensor | None = None) -> tuple[th.Tensor, ...]:
+        """The twin critic (paper eq. (3), ``eq:residual_decomposition``):
+        Q_k(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a; theta), k = 1, 2, each ``[n, 1]``
+        (Q_k = Q_res_k alone with ``residual_critic=False``, no-R).
+
+        :param base_values: psi(s, a, z_r)^T w_r of ``(obs, actions)`` cached by ReLA's replay
+            buffer (:class:`~sb3_latent.rela.buffers.BaseValueReplayBuffer`); computed here when ``None``.
+        """
+        residuals = self.critic(obs, actions)
+        if not self.residual_critic:
+            return residuals
+        if base_values is None:
+            with th.no_grad():
+                base_values = self.base_q(obs, actions)
+        return tuple(base_values + q for q in residuals)
+
+    def act_with_base_value(self, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        """a = pi_z(s) and its base value psi(s, a, z_r)^T w_r (``None`` with ``residual_critic=False``),
+        differentiable in z where gradients are enabled: what both the TD target and the actor
+        objective evaluate at the batch's next states s'.
+
+        :param state_parts: the stored :meth:`next_state_parts` of ``obs``, if at hand (same values, less work).
+        """
+        parts = state_parts or {}
+        actions = self.actor.forward_from_observation_part(parts["actor"]) if "actor" in parts else self.actor(obs)
+        base = self.base_q(obs, actions, parts.get("successor")) if self.residual_critic else None
+        return actions, base
+
+    @th.no_grad()
+    def td_target(
+        self,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+        next_obs: th.Tensor,
+        next_actions: th.Tensor,
+        next_base: th.Tensor | None,
+        noise_std: float,
+        noise_clip: float,
+    ) -> th.Tensor:
+        """The TD target of the critic (paper Algorithm 1, with TD3's clipped double Q and target smoothing):
+        y = r + gamma (1 - d) (psi(s', a', z_r)^T w_r + min_k Q'_res_k(s', clip(a' + eps, -1, 1))),
+        a' = pi_z(s'), eps ~ clip(N(0, noise_std^2), -noise_clip, noise_clip); ``[n, 1]``.
+
+        :param discounts: gamma, or per-transition discounts ``[n, 1]``.
+        :param next_actions: pi_z(s') (:meth:`act_with_base_value`).
+        :param next_base: psi(s', pi_z(s'), z_r)^T w_r, or ``None`` (no-R).
+        """
+        noise = (th.randn_like(next_actions) * noise_std).clamp(-noise_clip, noise_clip)
+        smoothed = (next_actions.detach() + noise).clamp(-1, 1)
+        next_q = th.cat(self.critic_target(next_obs, smoothed), dim=1).min(dim=1, keepdim=True).values
+        if next_base is not None:
+            next_q = next_q + next_base.detach()
+        return rewards + (1 - dones) * discounts * next_q
+
+    def actor_objective(self, obs: th.Tensor, actions: th.Tensor, base_values: th.Tensor | None) -> th.Tensor:
+        """What the actor step ascends in z (paper eq. (4), ``eq:latent_policy_update``):
+        E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))], a scalar. The gradient reaches z
+        through ``actions`` and ``base_values`` (:meth:`act_with_base_value`); the critic's
+        weights get none.
+
+        :param actions: pi_z(s) of ``obs``, differentiable in z.
+        :param base_values: psi(s, pi_z(s), z_r)^T w_r, differentiable in z, or ``None`` (no-R).
+        """
+        for param in self.critic_parameters:
+            param.requires_grad_(False)
+        q = self.critic.q1_forward(obs, actions)
+        for param in self.critic_parameters:
+            param.requires_grad_(True)
+        if base_values is not None:
+            q = q + base_values
+        return q.mean()
 
     # -- SB3 policy API ------------------------------------------------------------------
     def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
@@ -338,54 +349,3 @@ class ResidualLatentPolicy(BasePolicy):
             for module in self._mode_modules:
                 module.training = mode
             self.training = mode
-
-
-class ZeroShotTD3Policy(TD3Policy):
-    """SB3's TD3 policy whose actor (and target actor) is a trainable copy of the BFM actor
-    (:class:`BFMActor`), started at pi_{z_r}; the critic is TD3's, trained from scratch.
-
-    :param z_dim: latent dimension d of the BFM.
-    :param actor_hidden_dim: hidden width of the BFM actor.
-    :param actor_embedding_dim: embedding width of the BFM actor.
-    :param net_arch: the critic's hidden layers (default 2x1024, paper appendix); the
-        actor's architecture is the BFM's.
-    :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`;
-        ``optimizer_kwargs`` defaults to ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
-    """
-
-    actor: BFMActor
-    actor_target: BFMActor
-
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        z_dim: int,
-        actor_hidden_dim: int,
-        actor_embedding_dim: int,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        **kwargs: Any,
-    ) -> None:
-        self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
-        optimizer_class = kwargs.setdefault("optimizer_class", th.optim.Adam)
-        kwargs["optimizer_kwargs"] = default_optimizer_kwargs(optimizer_class, kwargs.get("optimizer_kwargs"))
-        super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs)
-        self.register_buffer("z_r", th.zeros(z_dim))
-
-    def make_actor(self, features_extractor: Any = None) -> BFMActor:
-        return BFMActor(self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim).to(
-            self.device
-        )
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        data.update(z_dim=self.z_dim, actor_hidden_dim=self.actor_hidden_dim, actor_embedding_dim=self.actor_embedding_dim)
-        return data
-
-    def init_adaptation(self, bfm: BaseBFM, z_r: th.Tensor, z_init: th.Tensor) -> None:
-        """Start actor and target actor as pi_{z_init} (z_init = z_r unless no-I)."""
-        with th.no_grad():
-            self.z_r.copy_(z_r)
-        self.actor.copy_from(bfm, z_init)
-        self.actor_target.load_state_dict(self.actor.state_dict())

@@ -21,12 +21,8 @@ built in memory or moved elsewhere. A BFM whose weights do not match the fingerp
 
 from __future__ import annotations
 
-import io
-import os
-import pathlib
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import TD3
@@ -34,223 +30,15 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_latent.arguments import check_argument_types
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, checked_fingerprint, load_bfm
+from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.nn import project_to_cap
-from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
-from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs.suite import parse_env_id
-from sb3_latent.latent_env import BFMLatentEnv
+from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
 from sb3_latent.rela.buffers import BaseValueReplayBuffer
-from sb3_latent.rela.policies import ResidualLatentPolicy, bfm_actor_kwargs
-from sb3_latent.serialization import PickleFreeSaveMixin, load_replay_buffer, save_replay_buffer
-
-SelfBFMAlgorithm = TypeVar("SelfBFMAlgorithm", bound="BFMAdaptationMixin")
-BFMArg = BaseBFM | str | os.PathLike | None
-Z_INITS = ("zero_shot", "random")
-
-
-def _find_latent_env(env: Any) -> BFMLatentEnv | None:
-    """The :class:`BFMLatentEnv` in a wrapper chain, or None."""
-    while isinstance(env, gym.Wrapper):
-        env = env.env
-    return env if isinstance(env, BFMLatentEnv) else None
-
-
-def split_env(env: GymEnv | str | None) -> tuple[GymEnv | str | None, BaseBFM | None, BFMLatentEnv | None]:
-    """Turn ReLA's ``env`` argument into ``(task env for SB3, BFM of a latent env, latent env)``.
-
-    A latent id or latent env is unwrapped to its task env; anything else is returned as is.
-    """
-    if isinstance(env, str) and env.endswith("-latent-v0"):
-        env = gym.make(env)
-    if isinstance(env, VecEnv):
-        if any(isinstance(sub_env, BFMLatentEnv) for sub_env in env.get_attr("unwrapped")):
-            raise ValueError(
-                "a VecEnv of latent envs: ReLA and the TD3 baselines act on the task env with env actions; "
-                "pass the task env (e.g. 'sb3_latent/pointmass_maze-reach_top_left-v0') and bfm=..."
-            )
-        return env, None, None
-    if env is None or isinstance(env, str):
-        return env, None, None
-    latent = _find_latent_env(env)
-    if latent is None:
-        return env, None, None
-    return latent.task_env, latent.bfm, latent
-
-
-def _task_id(env: GymEnv | str) -> str:
-    if isinstance(env, str):
-        return env
-    spec = env.get_attr("spec", [0])[0] if isinstance(env, VecEnv) else env.spec
-    if spec is None:
-        raise ValueError("the env has no spec id: pass the task's id, e.g. 'sb3_latent/pointmass_maze-reach_top_left-v0'")
-    return spec.id
-
-
-class BFMAdaptationMixin(PickleFreeSaveMixin):
-    """What ReLA and the TD3 baselines share on top of SB3's off-policy machinery:
-
-    - resolving the frozen BFM (object, checkpoint path, latent env, or the shipped default),
-      freezing it, checking it against the env, and the zero-shot vectors z_r, w_r;
-    - the warm start (WSRL): the first ``warm_start_steps`` transitions are collected by the
-      initial policy, frozen (no gradient step before SB3's ``learning_starts``, which is set
-      to ``warm_start_steps``), never by SB3's uniform random actions;
-    - save/load without the BFM's weights (see the module docstring) and the
-      ``adaptation/*`` logger keys.
-
-    Subclasses call :meth:`_prepare` before the SB3 constructor and implement :meth:`_init_policy`.
-    """
-
-    bfm: BFMArg
-    bfm_source: str | None
-    bfm_fingerprint: str | None
-    z_init: str
-    warm_start_steps: int
-    policy: Any
-
-    def _prepare(self, env: GymEnv | str | None, bfm: BFMArg, latent: BFMLatentEnv | None, z_init: str, warm_start_steps: int) -> None:
-        """Set the BFM-side attributes before SB3's constructor; for a new model (``env`` given)
-        resolve the BFM now and compute z_r, w_r from the task reward."""
-        if z_init not in Z_INITS:
-            raise ValueError(f"z_init={z_init!r}: expected one of {Z_INITS}")
-        check_argument_types(type(self).__name__, ints={"warm_start_steps": warm_start_steps})
-        if warm_start_steps < 0:
-            raise ValueError(f"warm_start_steps={warm_start_steps}: expected >= 0")
-        if latent is not None and bfm is not None and bfm is not latent.bfm:
-            raise ValueError("env is a BFMLatentEnv with its own BFM: do not pass another `bfm`")
-        self.bfm, self.bfm_source, self.bfm_fingerprint = bfm if bfm is not None else (latent.bfm if latent else None), None, None
-        if latent is not None:
-            self.bfm_source = latent.bfm_path
-        self.z_init, self.warm_start_steps = z_init, warm_start_steps
-        self._zero_shot: tuple[th.Tensor, th.Tensor] | None = None
-        if env is None:
-            return
-        task_id = _task_id(env)
-        self._resolve_bfm(domain=parse_env_id(task_id)[0])
-        assert isinstance(self.bfm, BaseBFM)
-        if latent is not None:
-            w_r = th.as_tensor(np.asarray(latent.w_r), dtype=th.float32)
-            z_r = th.as_tensor(np.asarray(latent.z_r), dtype=th.float32)
-        else:
-            with th.no_grad():
-                w_r = task_reward_weights(self.bfm, task_id).float().cpu()
-                z_r = self.bfm.project_z(w_r).cpu()
-        self._zero_shot = (z_r, w_r)
-
-    def _resolve_bfm(self, domain: str | None = None) -> BaseBFM:
-        """Turn ``self.bfm`` (object, path, shipped name, or None) into the frozen model; on load, check it
-        against the saved fingerprint."""
-        bfm = self.bfm
-        if isinstance(bfm, (str, os.PathLike)):
-            folder = bfm_folder(bfm)
-            # A shipped model (bfm_folder found it by name) is recorded by name, a folder by its
-            # absolute path: load() then works from any working directory.
-            self.bfm_source = str(bfm) if folder != pathlib.Path(bfm) else str(folder.resolve())
-            bfm = load_bfm(folder)
-        elif bfm is None:
-            if self.bfm_source is not None:
-                try:
-                    bfm = load_bfm(bfm_folder(self.bfm_source))
-                except CheckpointError as error:
-                    raise CheckpointError(f"{error}. This model was adapted on that BFM: pass it as load(..., bfm=<model or folder>)") from error
-            elif domain is not None:
-                self.bfm_source = default_pretrained_name(domain)
-                bfm = load_pretrained(self.bfm_source)
-            else:
-                raise ValueError(
-                    f"{type(self).__name__} was saved with a BFM built in memory (no checkpoint path recorded): "
-                    "pass it to load(..., bfm=...), or a BFMLatentEnv as env"
-                )
-        if not isinstance(bfm, BaseBFM):
-            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
-        bfm.eval().requires_grad_(False)
-        self.bfm, self.bfm_fingerprint = bfm, checked_fingerprint(bfm, self.bfm_fingerprint, repr(self.bfm_source))
-        return bfm
-
-    def _setup_model(self) -> None:
-        bfm = self._resolve_bfm()
-        self.policy_kwargs = {**bfm_actor_kwargs(bfm), **self.policy_kwargs}
-        super()._setup_model()  # type: ignore[misc]
-        bfm.to(self.device)  # type: ignore[attr-defined]
-        bfm.check_spaces(self.observation_space, self.action_space, source=self.bfm_source or type(bfm).__name__)  # type: ignore[attr-defined]
-        if self._zero_shot is not None:
-            z_r, w_r = (v.to(self.device) for v in self._zero_shot)  # type: ignore[attr-defined]
-            z_init = z_r if self.z_init == "zero_shot" else bfm.sample_z(1).reshape(-1).to(self.device)  # type: ignore[attr-defined]
-            self._init_policy(bfm, z_r, w_r, z_init)
-        else:
-            self._attach_policy(bfm)
-
-    def _init_policy(self, bfm: BaseBFM, z_r: th.Tensor, w_r: th.Tensor, z_init: th.Tensor) -> None:
-        """Start the policy at z_init (z_r, or random for no-I) for the task (z_r, w_r)."""
-        raise NotImplementedError
-
-    def _attach_policy(self, bfm: BaseBFM) -> None:
-        """Give a policy being loaded its frozen BFM (its weights come from the saved state_dict)."""
-
-    def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """Warm start (WSRL): before ``learning_starts`` (= ``warm_start_steps``) SB3 would draw
-        uniform random actions; here the steps are always taken by the policy plus the
-        exploration noise. No gradient step happens before ``learning_starts``, so during the
-        warm start that policy is the frozen initial one (pi_{z_r})."""
-        return super()._sample_action(0, action_noise, n_envs)  # type: ignore[misc]
-
-    def _record_adaptation(self) -> None:
-        """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r) and ``adaptation/z_norm``."""
-        z, z_r = self.policy.actor.z.detach(), self.policy.z_r
-        self.logger.record("adaptation/cos_sim_zr", F.cosine_similarity(z, z_r, dim=0).item())  # type: ignore[attr-defined]
-        self.logger.record("adaptation/z_norm", z.norm().item())  # type: ignore[attr-defined]
-
-    @property
-    def z(self) -> np.ndarray:
-        """The latent the policy acts with."""
-        return self.policy.actor.z.detach().cpu().numpy().copy()
-
-    @property
-    def z_r(self) -> np.ndarray:
-        """The zero-shot latent of the task, on the sqrt(d) sphere."""
-        return self.policy.z_r.cpu().numpy().copy()
-
-    def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["bfm", "_zero_shot"]  # type: ignore[misc]
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """The replay buffer as an ``.npz`` (arrays and a JSON header), not SB3's pickle."""
-        assert self.replay_buffer is not None, "The replay buffer is not defined"  # type: ignore[attr-defined]
-        save_replay_buffer(self.replay_buffer, path)  # type: ignore[attr-defined]
-
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """Load a buffer written by :meth:`save_replay_buffer` (``truncate_last_traj`` concerns
-        SB3's HER buffers only, which these algorithms do not use)."""
-        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device, self.n_envs)  # type: ignore[attr-defined]
-
-    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        """Accepts a BFMLatentEnv too (its task env is used)."""
-        task_env, _, _ = split_env(env)
-        super().set_env(task_env, force_reset)  # type: ignore[misc]
-
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfBFMAlgorithm],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | str | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfBFMAlgorithm:
-        """SB3's ``load``; ``env`` may be a BFMLatentEnv (its task env and BFM are used), and
-        ``bfm=`` gives the frozen model when the recorded checkpoint is not available."""
-        task_env, latent_bfm, _ = split_env(env)
-        if isinstance(task_env, str):
-            task_env = gym.make(task_env)
-        if latent_bfm is not None:
-            kwargs.setdefault("bfm", latent_bfm)
-        return super().load(path, env=task_env, device=device, custom_objects=custom_objects, print_system_info=print_system_info, force_reset=force_reset, **kwargs)  # type: ignore[misc]
+from sb3_latent.rela.policies import ResidualLatentPolicy
+from sb3_latent.rela.state_parts import has_state_parts
 
 
 class ReLA(BFMAdaptationMixin, TD3):
@@ -426,13 +214,14 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     def _attach_replay_cache(self) -> None:
         """Let a :class:`BaseValueReplayBuffer` cache psi(s, a, z_r)^T w_r of its transitions
-        and the state-only parts of pi_z(s') and psi(s', ., z_r)."""
+        and the state-only parts of pi_z(s') and psi(s', ., z_r) (:mod:`sb3_latent.rela.state_parts`,
+        for a BFM that has them)."""
         buffer = getattr(self, "replay_buffer", None)
         if isinstance(buffer, BaseValueReplayBuffer):
             cached = self._use_replay_cache()
             buffer.set_cache_fns(
                 self.policy.base_q if cached and self.policy.residual_critic else None,
-                self.policy.next_state_parts if cached else None,
+                self.policy.next_state_parts if cached and has_state_parts(self.policy.bfm) else None,
             )
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
@@ -464,7 +253,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         return True
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        policy, residual = self.policy, self.policy.residual_critic
+        policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         actor_losses, critic_losses = [], []
@@ -472,50 +261,28 @@ class ReLA(BFMAdaptationMixin, TD3):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
-            # psi(s, a, z_r)^T w_r of the stored transitions, cached by BaseValueReplayBuffer.
-            base_q = getattr(data, "base_values", None)
-            # The state-only parts of pi_z(s') and psi(s', ., z_r), cached by the same buffer.
-            parts = getattr(data, "next_state_parts", None) or {}
-
+            # What the frozen BFM gives of the sampled transitions, cached by BaseValueReplayBuffer
+            # (None from another buffer class: then computed by the policy).
+            base_values, next_state_parts = getattr(data, "base_values", None), getattr(data, "next_state_parts", None)
             delayed_step = self._n_updates % self.policy_delay == 0
             actor_step = delayed_step and self._n_updates > self.critic_warmup_steps
-            # pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r serve both the TD target (detached) and,
-            # on actor steps, the actor loss over the batch's next states s' (visited states,
-            # like s): one actor and one psi forward per update instead of two each.
-            with th.set_grad_enabled(actor_step):
-                if "actor" in parts:
-                    next_actions = self.actor.forward_from_observation_part(parts["actor"])
-                else:
-                    next_actions = self.actor(data.next_observations)
-                next_base = policy.base_q(data.next_observations, next_actions, parts.get("successor")) if residual else None
-            with th.no_grad():
-                if residual and base_q is None:
-                    base_q = policy.base_q(data.observations, data.actions)
-                noise = (th.randn_like(next_actions) * self.target_policy_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
-                smoothed = (next_actions.detach() + noise).clamp(-1, 1)
-                next_q = th.cat(self.critic_target(data.next_observations, smoothed), dim=1).min(dim=1, keepdim=True).values
-                if next_base is not None:
-                    next_q = next_q + next_base.detach()
-                target_q = data.rewards + (1 - data.dones) * discounts * next_q
 
-            current_q = self.critic(data.observations, data.actions)
-            if residual:
-                current_q = tuple(base_q + q for q in current_q)
+            # pi_z(s') and its base value serve both the TD target and, on actor steps, the
+            # actor objective over the batch's next states s' (visited states, like s).
+            with th.set_grad_enabled(actor_step):
+                next_actions, next_base = policy.act_with_base_value(data.next_observations, next_state_parts)
+            target_q = policy.td_target(
+                data.rewards, data.dones, discounts, data.next_observations, next_actions, next_base,
+                self.target_policy_noise, self.target_noise_clip,
+            )
+            current_q = policy.q_values(data.observations, data.actions, base_values)
             critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
             if self._optimizer_step("critic", self.critic.optimizer, critic_loss):
                 critic_losses.append(critic_loss.item())
 
             if actor_step:
-                # The actor's backward only needs d/da: no gradient for the critic's weights.
-                for param in policy.critic_parameters:
-                    param.requires_grad_(False)
-                q = self.critic.q1_forward(data.next_observations, next_actions)
-                if next_base is not None:
-                    q = q + next_base
-                actor_loss = -q.mean()
-                for param in policy.critic_parameters:
-                    param.requires_grad_(True)
+                actor_loss = -policy.actor_objective(data.next_observations, next_actions, next_base)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
                     if self.trust_region_min_cos is not None:

@@ -1,0 +1,110 @@
+"""The policy parts that ReLA and the TD3 baselines share: the trainable copy of a BFM actor,
+the critic sizes of the paper, and how a frozen BFM is attached to a policy without becoming
+one of its submodules (so that neither ``state_dict``, ``.to(device)`` nor the optimisers see it).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.type_aliases import PyTorchObs
+from torch import nn
+
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.nn import ActorNetwork
+from sb3_latent.bfm.two_tower import TwoTowerBFM
+
+#: Critic trained from scratch (no-R, TD3 baselines): 2 layers of 1024 (paper appendix).
+SCRATCH_CRITIC_ARCH = [1024, 1024]
+
+
+def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
+    """Adam's fused kernel unless other arguments are given, as the BFM trainers use: the same
+    update as SB3's default per-tensor loop, in one kernel per parameter group (measured side
+    by side in ``benchmarks/fps.py``)."""
+    if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
+        return {"fused": True}
+    return optimizer_kwargs
+
+
+def attach_bfm(module: nn.Module, bfm: BaseBFM) -> None:
+    """Keep a reference to ``bfm`` on ``module`` without registering it as a submodule."""
+    object.__setattr__(module, "_bfm", bfm)
+
+
+def attached_bfm(module: nn.Module) -> BaseBFM:
+    bfm = module.__dict__.get("_bfm")
+    if bfm is None:
+        raise RuntimeError(
+            f"{type(module).__name__} has no BFM attached: call set_bfm(bfm) first "
+            "(the algorithm does it; a policy loaded on its own needs it too)"
+        )
+    return bfm
+
+
+class BFMActor(BasePolicy):
+    """A trainable copy of the BFM actor network with its latent z fixed (a buffer).
+
+    Initialised by :meth:`copy_from` with the BFM actor's weights and z = z_r, it starts as
+    the zero-shot policy pi_{z_r}; every weight of the network is then trained (TD3(I),
+    warm-start TD3, ReLA-a: search space "a" of paper Table 5).
+
+    :param observation_space: observation space of the task env.
+    :param action_space: action space of the task env.
+    :param z_dim: latent dimension d of the BFM.
+    :param hidden_dim: hidden width of the BFM actor.
+    :param embedding_dim: embedding width of the BFM actor.
+    """
+
+    def __init__(
+        self, observation_space: spaces.Space, action_space: spaces.Box, z_dim: int, hidden_dim: int | None, embedding_dim: int | None
+    ) -> None:
+        if hidden_dim is None or embedding_dim is None:
+            raise ValueError(
+                "BFMActor copies a BFM actor of the paper's architecture (ActorNetwork): this BFM has none, "
+                "so its actor's weights cannot be trained (adapt='actor', TD3(I)); adapt its latent z instead"
+            )
+        super().__init__(observation_space, action_space, squash_output=True)
+        self.z_dim, self.hidden_dim, self.embedding_dim = z_dim, hidden_dim, embedding_dim
+        obs_dim = spaces.flatdim(observation_space)
+        self.net = ActorNetwork(obs_dim, get_action_dim(action_space), z_dim, hidden_dim, embedding_dim)
+        self.register_buffer("z", th.zeros(z_dim))
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(z_dim=self.z_dim, hidden_dim=self.hidden_dim, embedding_dim=self.embedding_dim)
+        return data
+
+    def copy_from(self, bfm: BaseBFM, z: th.Tensor) -> None:
+        """Load the BFM actor's weights and fix the latent to ``z`` (on the sqrt(d) sphere)."""
+        if not isinstance(bfm, TwoTowerBFM):
+            raise ValueError(f"BFMActor copies an ActorNetwork: {type(bfm).__name__} has none")
+        self.net.load_state_dict(bfm.actor.state_dict())
+        with th.no_grad():
+            self.z.copy_(z)
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        obs = obs.float()
+        return self.net(obs, self.z.expand(obs.shape[0], -1))
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self(observation)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return list(self.net.parameters())
+
+    def after_step(self) -> None:
+        """Nothing to do: the weights are unconstrained."""
+
+
+def bfm_actor_kwargs(bfm: BaseBFM) -> dict[str, int | None]:
+    """The architecture of ``bfm``'s actor, as policy kwargs (plain ints, saved with the model);
+    the widths are ``None`` for a BFM whose actor is not an :class:`~sb3_latent.bfm.nn.ActorNetwork`
+    (its actor cannot be copied: :class:`BFMActor` refuses it)."""
+    if isinstance(bfm, TwoTowerBFM):
+        return {"z_dim": bfm.z_dim, "actor_hidden_dim": bfm.config.hidden_dim, "actor_embedding_dim": bfm.config.embedding_dim}
+    return {"z_dim": bfm.z_dim, "actor_hidden_dim": None, "actor_embedding_dim": None}
