@@ -6,15 +6,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_latent_env import small_fb
 
 SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "adaptation.py"
 
 
 @pytest.fixture(scope="module")
-def bfm_path(tmp_path_factory):
+def bfm_path(tmp_path_factory, make_tiny_fb):
     path = tmp_path_factory.mktemp("bfm") / "checkpoint"
-    small_fb(start="uniform").save(path)  # every task has reward somewhere in its buffer
+    make_tiny_fb(start="uniform").save(path)  # every task has reward somewhere in its buffer
     return path
 
 

@@ -5,16 +5,30 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.baselines import ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
-from test_rela import ENV_ID, FAST, bfm_state, make_bfm, noise, assert_same_state
 
+ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
+FAST = dict(batch_size=32, seed=0)
 SMALL_CRITIC = {"net_arch": [64, 64]}  # the paper's 2x1024 critic is the default; small keeps the test fast
 
 
 @pytest.fixture(scope="module")
-def bfm():
-    return make_bfm()
+def bfm(make_tiny_fb):
+    return make_tiny_fb()
+
+
+def noise(sigma: float = 0.2) -> NormalActionNoise:
+    return NormalActionNoise(np.zeros(2), sigma * np.ones(2))
+
+
+def bfm_state(bfm) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in bfm.state_dict().items()}
+
+
+def assert_same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
 
 
 def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bfm, tmp_path):

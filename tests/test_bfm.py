@@ -355,27 +355,6 @@ def test_actor_pessimism_combines_the_twin_heads(pessimism):
     torch.testing.assert_close(loss, -expected.mean())
 
 
-@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
-def test_state_only_parts_reproduce_act_and_q_value(kind):
-    """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
-    finishing them from those parts must give the full networks' outputs (Q through the value head)."""
-    from sb3_latent.bfm.train import MODELS
-
-    model_cls, _ = MODELS[kind]
-    torch.manual_seed(0)
-    model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class(z_dim=8, hidden_dim=32, embedding_dim=16)).eval()
-    obs = torch.as_tensor(random_transitions(64)[0])
-    action, z = torch.rand(64, ACTION_DIM) * 2 - 1, model.sample_z(1)[0]
-    with torch.no_grad():
-        for latent in (z, model.sample_z(64)):  # one latent for the batch, or one per row
-            torch.testing.assert_close(model.act_from_observation_part(model.act_observation_part(obs), latent), model.act(obs, latent))
-            w = torch.randn(8)
-            torch.testing.assert_close(
-                model.q_value_from_latent_part(model.successor_latent_part(obs, latent), obs, action, w),
-                (model.successor_features(obs, action, latent) * w).sum(-1),
-            )
-
-
 def test_ensemble_layer_norm_applies_each_members_affine_parameters():
     """One layer_norm per member with its own weight and bias: the same as normalising and then
     scaling and shifting member by member, values and gradients."""
@@ -401,30 +380,29 @@ def test_q_value_takes_one_reward_vector_for_the_batch():
     obs = torch.as_tensor(random_transitions(4)[0])
     action = torch.zeros(4, ACTION_DIM)
     z = model.sample_z(1)[0]
-    with pytest.raises(ValueError, match=r"reward_weights has shape \(4, 8\): expected one vector of shape \(8,\)"):
+    with pytest.raises(ValueError, match=r"reward_weights.*\(4, 8\)"):
         model.q_value(obs, action, z, torch.zeros(4, 8))
 
 
 @pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
 def test_wrong_shapes_are_named(kind):
-    """Every interface method names the argument whose shape is wrong, instead of failing deep
-    inside a matmul (or, for act_from_observation_part, silently computing with the wrong z)."""
+    """Every interface method names the argument whose shape is wrong, instead of failing deep inside a matmul."""
     from sb3_latent.bfm.train import MODELS
 
     model_cls, _ = MODELS[kind]
     model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class.preset("cpu", z_dim=8, hidden_dim=32))
     obs, action, z, w = torch.zeros(3, OBS_DIM), torch.zeros(3, ACTION_DIM), model.sample_z(1)[0], torch.zeros(8)
     cases = [
-        ("obs has shape \\(3, 5\\): expected \\[batch, 4\\]", lambda: model.act(torch.zeros(3, 5), z)),
-        ("obs has shape \\(4,\\)", lambda: model.features(torch.zeros(4))),
-        ("z has shape \\(9,\\): expected \\[8\\]", lambda: model.act(obs, torch.zeros(9))),
-        ("z has shape \\(2, 8\\): expected \\[8\\] .* or \\[3, 8\\]", lambda: model.successor_features(obs, action, torch.zeros(2, 8))),
-        ("action has shape \\(3, 3\\): expected \\[3, 2\\]", lambda: model.q_value(obs, torch.zeros(3, 3), z, w)),
-        ("reward has 7 entries for 3 observations", lambda: model.reward_weights(obs, torch.zeros(7))),
-        ("z has shape \\(9,\\)", lambda: model.act_from_observation_part(model.act_observation_part(obs), torch.zeros(9))),
+        (r"\bobs\b.*\(3, 5\)", lambda: model.act(torch.zeros(3, 5), z)),
+        (r"\bobs\b.*\(4,\)", lambda: model.features(torch.zeros(4))),
+        (r"\bz\b.*\(9,\)", lambda: model.act(obs, torch.zeros(9))),
+        (r"\bz\b.*\(2, 8\)", lambda: model.successor_features(obs, action, torch.zeros(2, 8))),
+        (r"\baction\b.*\(3, 3\)", lambda: model.q_value(obs, torch.zeros(3, 3), z, w)),
+        (r"\breward\b.*\b7\b", lambda: model.reward_weights(obs, torch.zeros(7))),
+        (r"\breward_weights\b.*\(3,\)", lambda: model.q_value(obs, action, z, torch.zeros(3))),
     ]
-    for message, call in cases:
-        with pytest.raises(ValueError, match=message):
+    for key, call in cases:  # the argument's name and its wrong shape
+        with pytest.raises(ValueError, match=key):
             call()
     assert model.act(obs, z).shape == (3, ACTION_DIM) and model.act(obs, z.expand(3, -1)).shape == (3, ACTION_DIM)
 

@@ -16,44 +16,12 @@ LATENT = latent_env_id("pointmass_maze", "reach_top_left")
 SHIPPED = (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file()
 
 
-def small_fb(seed: int = 0, obs_dim: int = 4, start: str = "task") -> FBModel:
-    """A tiny untrained FB model with an inference buffer from short random pointmass rollouts
-    (from the task's start room, or from all over the maze with ``start="uniform"``)."""
-    torch.manual_seed(seed)
-    envs = gym.make_vec(TASK, num_envs=8, start=start)
-    obs, _ = envs.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    rows = {name: [] for name in InferenceBuffer.field_names()}
-    for _ in range(50):
-        action = rng.uniform(-1, 1, size=(8, 2)).astype(np.float32)
-        next_obs, *_ = envs.step(action)
-        for name, value in zip(InferenceBuffer.field_names(), (obs, action, next_obs, envs.get_state())):
-            rows[name].append(value)
-        obs = next_obs
-    envs.close()
-    model = FBModel(obs_dim, 2, FBConfig(z_dim=8, hidden_dim=32, embedding_dim=16, backward_hidden_dim=32), domain="pointmass_maze")
-    buffer = {name: np.concatenate(value) for name, value in rows.items()}
-    if obs_dim != 4:
-        for name in ("observation", "next_observation"):
-            buffer[name] = np.zeros((len(buffer[name]), obs_dim), np.float32)
-    model.set_inference_buffer(InferenceBuffer(**buffer))
-    model.eval().requires_grad_(False)
-    return model
-
-
-@pytest.fixture(scope="module")
-def bfm_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bfm") / "checkpoint"
-    small_fb().save(path)
-    return path
-
-
-def test_spaces_and_latents(bfm_path):
-    env = BFMLatentEnv(TASK, bfm_path)
+def test_spaces_and_latents(tiny_fb_path):
+    env = BFMLatentEnv(TASK, tiny_fb_path)
     bfm = env.bfm
     assert env.action_space == gym.spaces.Box(-1, 1, (8,), np.float32)
     assert env.observation_space == env.task_env.observation_space
-    assert env.task_id == TASK and env.bfm_path == str(bfm_path)
+    assert env.task_id == TASK and env.bfm_path == str(tiny_fb_path)
     for vector in (env.w_r, env.z_r, env.z_r_action):
         assert vector.shape == (8,) and vector.dtype == np.float32
     np.testing.assert_allclose(env.w_r, task_reward_weights(bfm, TASK).numpy(), rtol=1e-6)
@@ -63,8 +31,8 @@ def test_spaces_and_latents(bfm_path):
     np.testing.assert_allclose(bfm.project_z(env.z_r_action).numpy(), env.z_r, rtol=1e-5, atol=1e-6)
 
 
-def test_step_runs_the_latent_policy(bfm_path):
-    env = BFMLatentEnv(TASK, bfm_path)
+def test_step_runs_the_latent_policy(tiny_fb_path):
+    env = BFMLatentEnv(TASK, tiny_fb_path)
     obs, _ = env.reset(seed=3)
     reference = gym.make(TASK)
     ref_obs, _ = reference.reset(seed=3)
@@ -79,8 +47,8 @@ def test_step_runs_the_latent_policy(bfm_path):
         assert reward == ref_reward and not terminated and not truncated
 
 
-def test_state_pass_through(bfm_path):
-    env = BFMLatentEnv(TASK, bfm_path)
+def test_state_pass_through(tiny_fb_path):
+    env = BFMLatentEnv(TASK, tiny_fb_path)
     env.reset(seed=0)
     for _ in range(10):
         env.step(env.action_space.sample())
@@ -95,9 +63,9 @@ def test_state_pass_through(bfm_path):
         assert rew_a == rew_b
 
 
-def test_action_noise_is_seeded_and_clipped(bfm_path):
+def test_action_noise_is_seeded_and_clipped(tiny_fb_path):
     def actions(seed):
-        env = BFMLatentEnv(TASK, bfm_path, action_noise=0.5, seed=seed)
+        env = BFMLatentEnv(TASK, tiny_fb_path, action_noise=0.5, seed=seed)
         env.reset()
         return np.stack([env.step(env.z_r_action)[4]["env_action"] for _ in range(20)])
 
@@ -106,11 +74,11 @@ def test_action_noise_is_seeded_and_clipped(bfm_path):
     assert not np.array_equal(noisy, actions(1))
     assert np.all(np.abs(noisy) <= 1.0)
     with pytest.raises(ValueError, match="action_noise"):
-        BFMLatentEnv(TASK, bfm_path, action_noise=-1.0)
+        BFMLatentEnv(TASK, tiny_fb_path, action_noise=-1.0)
 
 
-def test_registered_ids_and_env_checker(bfm_path):
-    env = gym.make(LATENT, bfm=bfm_path)
+def test_registered_ids_and_env_checker(tiny_fb_path):
+    env = gym.make(LATENT, bfm=tiny_fb_path)
     assert isinstance(env.unwrapped, BFMLatentEnv) and env.spec.id == LATENT
     check_env(env.unwrapped, skip_render_check=True)
     assert latent_env_id("walker", "flip") in gym.registry
@@ -127,30 +95,30 @@ def test_shipped_model_is_the_default():
 
 
 @pytest.mark.skipif(not (PRETRAINED_DIR / "pointmass_maze_hilp" / "config.json").is_file(), reason="needs the shipped HILP model")
-def test_a_shipped_model_by_name(tmp_path, monkeypatch):
+def test_a_shipped_model_by_name(tmp_path, monkeypatch, make_tiny_fb):
     """bfm= takes a shipped model's name; a folder of that name in the working directory wins."""
     env = gym.make(LATENT, bfm="pointmass_maze_hilp")
     assert env.unwrapped.bfm.kind == "hilp"
     assert env.unwrapped.bfm_path == str(PRETRAINED_DIR / "pointmass_maze_hilp")
     monkeypatch.chdir(tmp_path)
-    small_fb().save(tmp_path / "pointmass_maze_hilp")
+    make_tiny_fb().save(tmp_path / "pointmass_maze_hilp")
     assert gym.make(LATENT, bfm="pointmass_maze_hilp").unwrapped.bfm.kind == "fb"
     with pytest.raises(CheckpointError, match="no_such_model"):
         gym.make(LATENT, bfm="no_such_model")
 
 
-def test_clear_errors(bfm_path, tmp_path):
+def test_clear_errors(tiny_fb_path, tmp_path, make_tiny_fb):
     wrong = tmp_path / "wrong_dims"
-    small_fb(obs_dim=5).save(wrong)
+    make_tiny_fb(obs_dim=5).save(wrong)
     with pytest.raises(ValueError, match=f"{wrong}.*obs_dim is 5"):
         BFMLatentEnv(TASK, wrong)
     with pytest.raises(ValueError, match="Pendulum-v1.*relabelled"):
-        BFMLatentEnv(gym.make("Pendulum-v1"), bfm_path)
+        BFMLatentEnv(gym.make("Pendulum-v1"), tiny_fb_path)
     with pytest.raises(ValueError, match="domain 'pointmass_maze'.*'walker'"):
-        BFMLatentEnv("sb3_latent/walker-stand-v0", bfm_path)
+        BFMLatentEnv("sb3_latent/walker-stand-v0", tiny_fb_path)
     with pytest.raises(RuntimeError, match="reset"):
-        BFMLatentEnv(TASK, bfm_path).step(np.zeros(8, np.float32))
-    env = BFMLatentEnv(TASK, bfm_path)
+        BFMLatentEnv(TASK, tiny_fb_path).step(np.zeros(8, np.float32))
+    env = BFMLatentEnv(TASK, tiny_fb_path)
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"action has shape \(7,\), expected \(8,\): a latent of the BFM's z_dim 8"):
         env.step(np.zeros(7, np.float32))
@@ -161,9 +129,9 @@ def test_clear_errors(bfm_path, tmp_path):
         evaluate_latents(bfm, LATENT, np.zeros(8), n_episodes=2)
 
 
-def test_td3_on_the_latent_env(bfm_path):
+def test_td3_on_the_latent_env(tiny_fb_path):
     """TD3-z: plain SB3 TD3 whose actions are latents."""
-    env = gym.make(LATENT, bfm=bfm_path)
+    env = gym.make(LATENT, bfm=tiny_fb_path)
     model = TD3("MlpPolicy", env, learning_starts=100, batch_size=32, policy_kwargs={"net_arch": [32, 32]}, seed=0)
     model.learn(300)
     assert model.num_timesteps == 300
@@ -171,12 +139,12 @@ def test_td3_on_the_latent_env(bfm_path):
     assert env.action_space.contains(action)
 
 
-def test_evaluate_latents_matches_single_env_rollouts(bfm_path):
+def test_evaluate_latents_matches_single_env_rollouts(tiny_fb_path):
     """evaluate_latents (one batch of envs, one latent per episode) gives the returns of plain
     single-env episodes of pi_z from the same seeds: copy i runs z[i] from reset(seed=seed + i)."""
     from sb3_latent.bfm import evaluate_latents, load_bfm
 
-    bfm = load_bfm(bfm_path)
+    bfm = load_bfm(tiny_fb_path)
     z = bfm.sample_z(2, generator=torch.Generator().manual_seed(0))
     batched = evaluate_latents(bfm, TASK, z, n_episodes=2, seed=5)
     assert abs(batched[0] - batched[1]) > 1.0  # the two latents act differently: a swap would show

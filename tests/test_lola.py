@@ -6,29 +6,24 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.logger import configure
-from test_latent_env import LATENT, SHIPPED, small_fb
 
 import sb3_latent  # noqa: F401
 from sb3_latent import BFMLatentEnv, LoLA
 from sb3_latent.bfm.nn import project_to_sphere
+from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.envs import DMCVectorEnv
 from sb3_latent.lola import LatentGaussianPolicy, rloo_advantages, rloo_gradient
 from sb3_latent.lola.lola import batched_policy
 
+LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
+SHIPPED = (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file()
 # Tiny updates: 2 start states x 2 latents x 10 steps = 40 env steps.
 TINY = {"n_trajectories": 4, "n_latents_per_state": 2, "lookahead_horizon": 10}
 
 
-@pytest.fixture(scope="module")
-def bfm_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bfm") / "checkpoint"
-    small_fb().save(path)
-    return path
-
-
 @pytest.fixture
-def env(bfm_path):
-    return gym.make(LATENT, bfm=bfm_path)
+def env(tiny_fb_path):
+    return gym.make(LATENT, bfm=tiny_fb_path)
 
 
 def test_rloo_advantages():
@@ -110,8 +105,8 @@ def test_lookahead_returns_match_a_manual_rollout(env):
     assert not torch.allclose(plain, returns)
 
 
-def test_batched_policy_matches_the_bfm_policy():
-    bfm = small_fb()
+def test_batched_policy_matches_the_bfm_policy(make_tiny_fb):
+    bfm = make_tiny_fb()
     act = batched_policy(bfm, 6)
     obs, z = torch.randn(6, bfm.obs_dim), bfm.sample_z(6)
     assert isinstance(act, torch.jit.ScriptModule)  # the fast path, not the eager fallback
@@ -142,13 +137,13 @@ def test_save_load_round_trip(env, tmp_path):
     assert loaded.num_timesteps == 120
 
 
-def test_another_bfm_is_refused(env, tmp_path):
+def test_another_bfm_is_refused(env, tmp_path, make_tiny_fb):
     """A saved mean latent belongs to one BFM's latent space: loading it, or setting an env,
     on another model fails with a clear error, and set_env leaves the model as it was."""
     model = LoLA("BFMPolicy", env, seed=0, **TINY)
     model.save(tmp_path / "lola")
     other_path = tmp_path / "other_bfm"
-    small_fb(seed=1).save(other_path)
+    make_tiny_fb(seed=1).save(other_path)
     other_env = gym.make(LATENT, bfm=other_path)
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
         LoLA.load(tmp_path / "lola", env=other_env)
@@ -194,8 +189,8 @@ def test_seeding_is_reproducible(env):
     assert not torch.equal(run(1), run(2))
 
 
-def test_eval_callback_and_progress_bar(env, bfm_path):
-    eval_env = gym.make(LATENT, bfm=bfm_path)
+def test_eval_callback_and_progress_bar(env, tiny_fb_path):
+    eval_env = gym.make(LATENT, bfm=tiny_fb_path)
     callback = EvalCallback(eval_env, eval_freq=60, n_eval_episodes=1, warn=False)
     model = LoLA("BFMPolicy", env, seed=0, **TINY)
     model.learn(80, callback=callback, progress_bar=True)

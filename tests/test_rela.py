@@ -10,41 +10,26 @@ import pytest
 import torch
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, task_reward_weights
+from sb3_latent.bfm import FBModel, InferenceBuffer, task_reward_weights
 from sb3_latent.bfm import CheckpointError, bfm_fingerprint
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
+from sb3_latent.rela.state_parts import (
+    actor_from_observation_part,
+    actor_observation_part,
+    has_state_parts,
+    successor_latent_part,
+    value_from_latent_part,
+)
 
 ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
-TINY = FBConfig(z_dim=8, hidden_dim=32, embedding_dim=16, backward_hidden_dim=32)
 FAST = dict(batch_size=32, seed=0)
 
 
-def rollout_buffer(n: int = 300, seed: int = 0) -> InferenceBuffer:
-    """An inference buffer from a short random-action pointmass rollout."""
-    env = gym.make(ENV_ID)
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    rows: dict[str, list] = {name: [] for name in InferenceBuffer.field_names()}
-    for _ in range(n):
-        action = rng.uniform(-1, 1, 2).astype(np.float32)
-        next_obs, _, terminated, truncated, _ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
-            rows[name].append(value)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    arrays = {name: np.asarray(v, dtype=np.float64 if name == "next_physics" else np.float32) for name, v in rows.items()}
-    return InferenceBuffer(**arrays)
-
-
-def make_bfm(seed: int = 0, config: FBConfig = TINY) -> FBModel:
-    torch.manual_seed(seed)
-    bfm = FBModel(4, 2, config, domain="pointmass_maze", preset="cpu")
-    bfm.set_inference_buffer(rollout_buffer(seed=seed))
-    return bfm
-
-
 @pytest.fixture(scope="module")
-def bfm() -> FBModel:
-    return make_bfm()
+def bfm(make_tiny_fb) -> FBModel:
+    return make_tiny_fb()
 
 
 def noise(sigma: float = 0.2) -> NormalActionNoise:
@@ -83,7 +68,7 @@ def test_learns_saves_and_loads(bfm, tmp_path, variant):
         assert key in model.logger.name_to_value
     if variant.get("adapt") != "actor":
         assert not np.allclose(model.z, start)
-        assert np.isclose(np.linalg.norm(model.z), np.sqrt(TINY.z_dim), atol=1e-5)  # back on the sphere
+        assert np.isclose(np.linalg.norm(model.z), np.sqrt(bfm.z_dim), atol=1e-5)  # back on the sphere
 
     obs = np.stack([model.observation_space.sample() for _ in range(16)])
     action, _ = model.predict(obs, deterministic=True)
@@ -117,7 +102,7 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
     assert residual.shape == (16, 1)
 
 
-def test_zero_shot_vectors_use_the_rewards_the_env_gave():
+def test_zero_shot_vectors_use_the_rewards_the_env_gave(bfm):
     """w_r is the reward the env itself gave at each inference-buffer transition, regressed on
     the features (FB: mean of r B(s')); z_r is its projection. The rewards are recorded from the
     env while the buffer is made, not recomputed by the relabelling code under test."""
@@ -135,7 +120,7 @@ def test_zero_shot_vectors_use_the_rewards_the_env_gave():
         obs = next_obs
     assert np.count_nonzero(rewards) > 10  # the start room's target: some reward to regress
     torch.manual_seed(0)
-    bfm = FBModel(4, 2, TINY, domain="pointmass_maze", preset="cpu")
+    bfm = FBModel(4, 2, bfm.config, domain="pointmass_maze", preset="cpu")
     bfm.set_inference_buffer(InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()}))
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST)
     with torch.no_grad():
@@ -303,8 +288,8 @@ def test_seeded_runs_are_reproducible(bfm):
     assert not np.array_equal(z1, z3)
 
 
-def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path):
-    bfm = make_bfm()
+def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path, make_tiny_fb):
+    bfm = make_tiny_fb()
     bfm.save(tmp_path / "bfm")
     model = ReLA("BFMPolicy", ENV_ID, bfm=str(tmp_path / "bfm"), action_noise=noise(), **FAST)
     model.learn(30)
@@ -314,12 +299,12 @@ def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path):
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert loaded.bfm_fingerprint == bfm_fingerprint(loaded.bfm)
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
-        ReLA.load(tmp_path / "rela.zip", bfm=make_bfm(seed=1))
+        ReLA.load(tmp_path / "rela.zip", bfm=make_tiny_fb(seed=1))
 
 
-def test_load_from_another_working_directory(tmp_path, monkeypatch):
+def test_load_from_another_working_directory(tmp_path, monkeypatch, make_tiny_fb):
     """A BFM given by a relative path is recorded by its absolute one: load() works from elsewhere."""
-    make_bfm().save(tmp_path / "runs" / "fb")
+    make_tiny_fb().save(tmp_path / "runs" / "fb")
     monkeypatch.chdir(tmp_path)
     model = ReLA("BFMPolicy", ENV_ID, bfm="runs/fb", **FAST)
     model.save(tmp_path / "rela.zip")
@@ -342,7 +327,7 @@ def test_clear_errors(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_init="zero")
     with pytest.raises(ValueError, match="adapt"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, adapt="weights")
-    wrong = FBModel(5, 2, TINY)
+    wrong = FBModel(5, 2, bfm.config)
     wrong.set_inference_buffer(InferenceBuffer(*(np.zeros((4, d), np.float32) for d in (5, 2, 5)), np.zeros((4, 4))))
     with pytest.raises(ValueError, match="obs_dim is 5"):
         ReLA("BFMPolicy", ENV_ID, bfm=wrong)
@@ -358,10 +343,10 @@ def test_clear_errors(bfm):
 
 
 def test_gamma_defaults_to_the_bfm_discount(bfm):
-    assert ReLA("BFMPolicy", ENV_ID, bfm=bfm).gamma == TINY.discount
+    assert ReLA("BFMPolicy", ENV_ID, bfm=bfm).gamma == bfm.config.discount
 
 
-def test_accepts_a_latent_env(bfm, tmp_path):
+def test_accepts_a_latent_env(bfm, tmp_path, make_tiny_fb):
     from sb3_latent.latent_env import BFMLatentEnv
 
     latent = BFMLatentEnv(ENV_ID, bfm=bfm)
@@ -375,7 +360,7 @@ def test_accepts_a_latent_env(bfm, tmp_path):
     loaded = ReLA.load(tmp_path / "rela.zip", env=latent)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     with pytest.raises(ValueError, match="its own BFM"):
-        ReLA("BFMPolicy", latent, bfm=make_bfm(seed=1))
+        ReLA("BFMPolicy", latent, bfm=make_tiny_fb(seed=1))
 
 
 def test_callbacks_and_vec_env(bfm):
@@ -483,7 +468,7 @@ def test_next_state_parts_stay_right_as_the_cache_grows_and_wraps(bfm, buffer_si
     actor_part = buffer.next_state_parts["actor"]
     assert len(actor_part) == min(buffer_size, 1024)  # memory follows the stored rows
     with torch.no_grad():
-        expected = bfm.act_observation_part(torch.as_tensor(buffer.next_observations[:size, 0]))
+        expected = actor_observation_part(bfm.actor, torch.as_tensor(buffer.next_observations[:size, 0]))
     torch.testing.assert_close(torch.as_tensor(actor_part[:size, 0]), expected)
 
 
@@ -585,3 +570,65 @@ def test_a_shipped_model_is_recorded_by_name():
     """bfm= a shipped model's name is saved as that name (the zip then loads on any install)."""
     model = ReLA("BFMPolicy", ENV_ID, bfm="pointmass_maze_hilp", **FAST)
     assert model.bfm_source == "pointmass_maze_hilp" and model.bfm.kind == "hilp"
+
+
+@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
+def test_state_parts_reproduce_act_and_q_value(kind):
+    """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
+    finishing them from those parts must give the full networks' outputs (Q through the value head)."""
+    model_cls, _ = MODELS[kind]
+    torch.manual_seed(0)
+    model = model_cls(4, 2, model_cls.config_class(z_dim=8, hidden_dim=32, embedding_dim=16)).eval()
+    assert has_state_parts(model)
+    obs = torch.rand(64, 4) * 0.6 - 0.3
+    action, w = torch.rand(64, 2) * 2 - 1, torch.randn(8)
+    with torch.no_grad():
+        for latent in (model.sample_z(1)[0], model.sample_z(64)):  # one latent for the batch, or one per row
+            actions = actor_from_observation_part(model.actor, actor_observation_part(model.actor, obs), latent)
+            torch.testing.assert_close(actions, model.act(obs, latent))
+            part = successor_latent_part(model.successor_network, obs, latent.expand(64, -1))
+            value = value_from_latent_part(model.successor_network, part, obs, action, w).mean(0).squeeze(-1)
+            torch.testing.assert_close(value, model.successor_features(obs, action, latent) @ w)
+
+
+class WholeForwardsBFM(BaseBFM):
+    """A BFM that implements only the interface (act, successor_features, features,
+    reward_weights), here by calling an FB model's networks whole: it has no state parts."""
+
+    kind = "whole_forwards_test"
+
+    def __init__(self, fb: FBModel) -> None:
+        super().__init__(fb.obs_dim, fb.action_dim, fb.config, domain=fb.domain)
+        self.fb = fb
+        self.inference_buffer = fb.inference_buffer
+
+    def act(self, obs, z, deterministic=True):
+        return self.fb.act(obs, z, deterministic)
+
+    def successor_features(self, obs, action, z):
+        return self.fb.successor_features(obs, action, z)
+
+    def features(self, obs):
+        return self.fb.features(obs)
+
+    def reward_weights(self, next_obs, reward):
+        return self.fb.reward_weights(next_obs, reward)
+
+
+def test_a_bfm_without_state_parts_adapts_through_its_interface(bfm):
+    """The generic path (issue 19): ReLA on a BFM with only BaseBFM's contract caches the base
+    value, no next-state parts, and tracks ReLA on the same networks with the parts (same maths)."""
+    generic = WholeForwardsBFM(bfm)
+    assert not has_state_parts(generic)
+    obs, action, z = torch.rand(16, 4) * 0.6 - 0.3, torch.rand(16, 2) * 2 - 1, bfm.sample_z(1)[0]
+    with torch.no_grad():
+        torch.testing.assert_close(generic.q_value(obs, action, z, z), bfm.q_value(obs, action, z, z), rtol=1e-5, atol=1e-5)
+    runs = {}
+    for name, model_bfm in (("parts", bfm), ("generic", generic)):
+        model = ReLA("BFMPolicy", ENV_ID, bfm=model_bfm, action_noise=noise(), **FAST)
+        model.learn(60)
+        runs[name] = model
+    data = runs["generic"].replay_buffer.sample(8)
+    assert data.base_values is not None and data.next_state_parts is None
+    assert runs["parts"].replay_buffer.sample(8).next_state_parts
+    np.testing.assert_allclose(runs["generic"].z, runs["parts"].z, atol=1e-4)

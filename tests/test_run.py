@@ -3,34 +3,16 @@ it counts its env steps, leaves the frozen BFM untouched, and moves what it adap
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
-from sb3_latent import LoLA, ReLA, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
+from sb3_latent import LoLA
 from sb3_latent.bfm import load_pretrained
-from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 
-TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
-LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
-SMALL = dict(batch_size=32, seed=0)  # batch 256 by default; the critics keep their default widths
-
-pytestmark = pytest.mark.skipif(
-    not (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file(), reason="needs the shipped model"
-)
-
-#: name -> (constructor on the shipped model, env steps to learn, updates expected)
-ALGOS: dict[str, tuple[Callable[[], Any], int, int]] = {
-    "lola": (lambda: LoLA("BFMPolicy", LATENT, seed=0), 5000, 2),
-    "rela": (lambda: ReLA("BFMPolicy", TASK, **SMALL), 64, 64),
-    "rela-a": (lambda: ReLAa("BFMPolicy", TASK, warm_start_steps=0, **SMALL), 64, 64),
-    "td3-i": (lambda: TD3Init("BFMPolicy", TASK, **SMALL), 64, 64),
-    "wsrl": (lambda: TD3WarmStart("BFMPolicy", TASK, warm_start_steps=32, **SMALL), 64, 32),
-    "wsrl-r": (lambda: TD3WarmStartResidual("BFMPolicy", TASK, warm_start_steps=32, **SMALL), 64, 32),
-    "td3-z": (lambda: make_td3_z(LATENT, learning_starts=0, **SMALL), 64, 64),
-}
+pytestmark = pytest.mark.usefixtures("needs_shipped_model")
 
 
 def adapted(model: Any) -> list[torch.Tensor]:
@@ -40,9 +22,8 @@ def adapted(model: Any) -> list[torch.Tensor]:
     return [p.detach().clone() for p in model.actor.parameters()]
 
 
-@pytest.mark.parametrize("name", list(ALGOS))
-def test_runs_on_the_shipped_model(name):
-    make, steps, updates = ALGOS[name]
+def test_runs_on_the_shipped_model(algo_name, shipped_algos):
+    make, steps, updates = shipped_algos[algo_name]
     model = make()
     shipped = load_pretrained("pointmass_maze_fb").state_dict()
     before = adapted(model)

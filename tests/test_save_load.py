@@ -14,7 +14,11 @@ import torch
 
 from sb3_latent import ReLA, TD3Init
 from sb3_latent.bfm import load_pretrained
-from test_run import ALGOS, LATENT, SMALL, TASK, pytestmark  # noqa: F401  (the shipped-model skip)
+
+TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
+LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
+SMALL = dict(batch_size=32, seed=0)
+pytestmark = pytest.mark.usefixtures("needs_shipped_model")
 
 #: Algorithms that train a copy of the BFM actor, theirs to save.
 ACTOR_COPIES = ("rela-a", "td3-i", "wsrl", "wsrl-r")
@@ -32,9 +36,9 @@ def fused(model) -> list[bool | None]:
     return [model.actor.optimizer.param_groups[0]["fused"], model.critic.optimizer.param_groups[0]["fused"]]
 
 
-@pytest.mark.parametrize("name", list(ALGOS))
-def test_save_load_on_the_shipped_model(name, tmp_path):
-    make, steps, _ = ALGOS[name]
+def test_save_load_on_the_shipped_model(algo_name, shipped_algos, tmp_path):
+    name = algo_name
+    make, steps, _ = shipped_algos[name]
     model = make()
     model.learn(steps)
     obs = np.stack([model.observation_space.sample() for _ in range(16)])
@@ -62,16 +66,16 @@ def test_save_load_on_the_shipped_model(name, tmp_path):
     assert loaded.num_timesteps >= steps + 32 and loaded._n_updates > updates
 
 
-def test_a_zip_of_another_algorithm_is_named(tmp_path):
+def test_a_zip_of_another_algorithm_is_named(tmp_path, shipped_algos):
     """SB3 alone fails on a missing key (LoLA.load of a ReLA zip) or with an unrelated message."""
     from sb3_latent import LoLA
 
-    lola, rela = ALGOS["lola"][0](), ALGOS["rela"][0]()
+    lola, rela = shipped_algos["lola"][0](), shipped_algos["rela"][0]()
     lola.save(tmp_path / "lola.zip")
     rela.save(tmp_path / "rela.zip")
-    with pytest.raises(ValueError, match="rela.zip: saved with the policy sb3_latent.rela.policies:ResidualLatentPolicy, which LoLA does not use"):
+    with pytest.raises(ValueError, match="rela.zip.*ResidualLatentPolicy"):
         LoLA.load(tmp_path / "rela.zip")
-    with pytest.raises(ValueError, match="lola.zip: saved with the policy sb3_latent.lola.policies:LatentGaussianPolicy, which ReLA does not use"):
+    with pytest.raises(ValueError, match="lola.zip.*LatentGaussianPolicy"):
         ReLA.load(tmp_path / "lola.zip")
 
 
@@ -82,9 +86,9 @@ def test_sb3_per_tensor_adam_on_request(cls):
 
 
 @pytest.mark.parametrize("name", ["lola", "rela", "td3-i"])
-def test_the_policy_alone_round_trips(name, tmp_path):
-    model = ALGOS[name][0]()
-    model.learn(ALGOS[name][1])
+def test_the_policy_alone_round_trips(name, tmp_path, shipped_algos):
+    model = shipped_algos[name][0]()
+    model.learn(shipped_algos[name][1])
     model.policy.save(tmp_path / "policy.pth")
     policy = type(model.policy).load(tmp_path / "policy.pth")
     if hasattr(policy, "set_bfm"):

@@ -16,12 +16,15 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import LinearSchedule
-from test_lola import TINY
-from test_rela import FAST, ENV_ID, make_bfm
-from test_latent_env import LATENT, small_fb
 
 from sb3_latent import LoLA, ReLA
 from sb3_latent.serialization import PICKLED, decode, encode
+
+ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
+LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
+FAST = dict(batch_size=32, seed=0)
+# Tiny LoLA updates: 2 start states x 2 latents x 10 steps = 40 env steps.
+TINY = {"n_trajectories": 4, "n_latents_per_state": 2, "lookahead_horizon": 10}
 
 
 def zip_data(path) -> dict:
@@ -48,18 +51,16 @@ def has_pickle(value) -> bool:
 
 
 @pytest.fixture(scope="module")
-def latent_env(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bfm") / "checkpoint"
-    small_fb().save(path)
-    return gym.make(LATENT, bfm=path)
+def latent_env(tiny_fb_path):
+    return gym.make(LATENT, bfm=tiny_fb_path)
 
 
-def test_lola_and_rela_zips_hold_no_pickle_and_round_trip(latent_env, tmp_path):
+def test_lola_and_rela_zips_hold_no_pickle_and_round_trip(latent_env, tmp_path, make_tiny_fb):
     lola = LoLA("BFMPolicy", latent_env, seed=0, learning_rate=LinearSchedule(0.1, 0.01, 0.5),
                 policy_kwargs={"optimizer_class": torch.optim.SGD}, **TINY)
     lola.learn(40)
     lola.save(tmp_path / "lola.zip")
-    rela = ReLA("BFMPolicy", ENV_ID, bfm=make_bfm(), action_noise=NormalActionNoise(np.zeros(2), 0.3 * np.ones(2)), **FAST)
+    rela = ReLA("BFMPolicy", ENV_ID, bfm=make_tiny_fb(), action_noise=NormalActionNoise(np.zeros(2), 0.3 * np.ones(2)), **FAST)
     rela.learn(40)
     rela.save(tmp_path / "rela.zip")
     for name in ("lola", "rela"):

@@ -6,20 +6,13 @@ import sys
 
 import pytest
 import yaml
-from test_latent_env import LATENT, small_fb
 
 from sb3_latent.lola import LoLA
 from sb3_latent.zoo import LATENT_ACTION_ALGOS, ZOO_HYPERPARAMS_DIR, algorithms
 
+LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
 TASK = LATENT.replace("-latent-v0", "-v0")
 ZOO_ONLY_KEYS = {"n_timesteps", "policy", "noise_type", "noise_std", "policy_kwargs"}
-
-
-@pytest.fixture(scope="module")
-def bfm_path(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bfm") / "checkpoint"
-    small_fb().save(path)
-    return path
 
 
 def zoo(*args: str, cwd) -> subprocess.CompletedProcess:
@@ -124,8 +117,8 @@ class _FirstChoiceTrial:
         pass
 
 
-def test_train_and_enjoy_lola_through_the_zoo(bfm_path, tmp_path):
-    bfm = f"bfm:'{bfm_path}'"
+def test_train_and_enjoy_lola_through_the_zoo(tiny_fb_path, tmp_path, make_tiny_fb):
+    bfm = f"bfm:'{tiny_fb_path}'"
     tiny = ["n_trajectories:4", "n_latents_per_state:2", "lookahead_horizon:10"]
     result = zoo("sb3_latent.train", "--algo", "lola", "--env", LATENT, "-n", "80", "--eval-freq", "-1", "-f", "logs",
                  "--env-kwargs", bfm, "-params", *tiny, cwd=tmp_path)
@@ -139,7 +132,7 @@ def test_train_and_enjoy_lola_through_the_zoo(bfm_path, tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     # Replayed on another BFM, the latent means nothing: enjoy's load gets the test env and refuses it.
     other = tmp_path / "other_bfm"
-    small_fb(seed=1).save(other)
+    make_tiny_fb(seed=1).save(other)
     result = zoo("sb3_latent.enjoy", "--algo", "lola", "--env", LATENT, "-f", "logs", "-n", "50", "--no-render",
                  "--env-kwargs", f"bfm:'{other}'", cwd=tmp_path)
     assert result.returncode != 0 and "is not the one this model was adapted on" in result.stderr, result.stderr[-3000:]
@@ -156,18 +149,18 @@ def test_the_zoo_refuses_an_env_id_of_the_wrong_kind(algo, env, message, tmp_pat
     assert result.returncode != 0 and f"--algo {algo} {message}" in result.stderr, result.stderr[-3000:]
 
 
-def test_train_rela_through_the_zoo(bfm_path, tmp_path):
+def test_train_rela_through_the_zoo(tiny_fb_path, tmp_path):
     result = zoo("sb3_latent.train", "--algo", "rela", "--env", TASK, "-n", "60", "--eval-freq", "-1", "-f", "logs",
-                 "-params", f"bfm:'{bfm_path}'", "batch_size:16", cwd=tmp_path)
+                 "-params", f"bfm:'{tiny_fb_path}'", "batch_size:16", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "logs" / "rela" / f"{TASK.replace('/', '-')}_1" / f"{TASK.replace('/', '-')}.zip").is_file()
 
 
-def test_optuna_sweep_with_shared_storage(bfm_path, tmp_path):
+def test_optuna_sweep_with_shared_storage(tiny_fb_path, tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     result = zoo("sb3_latent.train", "--algo", "lola", "--env", LATENT, "-n", "80", "-optimize", "--n-trials", "2",
                  "--n-evaluations", "1", "--eval-episodes", "1", "--storage", storage, "--study-name", "lola_test",
-                 "--env-kwargs", f"bfm:'{bfm_path}'", "-params", "n_trajectories:4", "n_latents_per_state:2",
+                 "--env-kwargs", f"bfm:'{tiny_fb_path}'", "-params", "n_trajectories:4", "n_latents_per_state:2",
                  "-f", "logs", "--no-optim-plots", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     import optuna

@@ -6,8 +6,7 @@ frozen part of that work is the same at every update that samples the transition
 - the base term of the critic (paper eq. (3)), psi(s, a, z_r)^T w_r of the stored (s, a);
 - at the next state s': the z-independent part of pi_z(s') (the observation's share of the
   actor's first layers) and the action-independent part of psi(s', ., z_r) (its (s, z)
-  tower), see :meth:`~sb3_latent.bfm.BaseBFM.act_observation_part` and
-  :meth:`~sb3_latent.bfm.BaseBFM.successor_latent_part`. An update then only runs the
+  tower), see :mod:`sb3_latent.rela.state_parts`. An update then only runs the
   z-dependent rest of pi_z(s') and the action-dependent rest of psi(s', pi_z(s'), z_r).
 
 :class:`BaseValueReplayBuffer` computes both in batched forwards over the transitions added
