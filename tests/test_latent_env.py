@@ -7,7 +7,12 @@ from stable_baselines3 import TD3
 
 import sb3_latent  # noqa: F401
 from sb3_latent import BFMLatentEnv
-from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, InferenceBuffer, evaluate_latents, infer_task_z, task_reward_weights
+from sb3_latent.bfm import (
+    CheckpointError,
+    evaluate_latents,
+    infer_task_z,
+    task_reward_weights,
+)
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.latent_env import latent_env_id
 

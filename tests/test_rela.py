@@ -10,8 +10,7 @@ import pytest
 import torch
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_latent.bfm import FBModel, InferenceBuffer, task_reward_weights
-from sb3_latent.bfm import CheckpointError, bfm_fingerprint
+from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_fingerprint, task_reward_weights
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA

@@ -24,8 +24,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_latent.arguments import check_argument_types
-from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.baselines.policies import ZeroShotTD3Policy
+from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
 from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH
 from sb3_latent.rela import ReLA
