@@ -42,7 +42,7 @@ from sb3_latent.envs.suite import parse_env_id
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
 #: Env steps timed per row (about 5 minutes in all on one quiet CPU core here).
 DEFAULT_STEPS = {
-    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 2_000, "rela_uncached": 1_500, "rela_unfused": 2_000, "rela_pd4": 2_500,
+    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 2_000, "rela_uncached": 1_500, "rela_pd4": 2_500,
     "rela_2threads": 2_500, "rela_tf4_2threads": 2_500, "rela_medium": 2_500, "rela_medium_2threads": 3_000, "td3i": 600,
     "td3i_medium": 1_000,
 }
@@ -208,8 +208,6 @@ def main(argv: list[str] | None = None) -> str:
         ("rela", "ReLA, UTD 1 (defaults: batch 256, policy_delay 1)", ReLA, {}, "highest", None),
         ("rela_uncached", "ReLA, UTD 1 (defaults), next-state parts recomputed at every update (`cache_next_state_parts=False`)",
          ReLA, {"replay_buffer_kwargs": {"cache_next_state_parts": False}}, "highest", None),
-        ("rela_unfused", "ReLA, UTD 1 (defaults), SB3's per-tensor Adam (`policy_kwargs={'optimizer_kwargs': {}}`)",
-         ReLA, {"policy_kwargs": {"optimizer_kwargs": {}}}, "highest", None),
         ("rela_pd4", "ReLA, UTD 1, policy_delay 4 (batch 256)", ReLA, {"policy_delay": 4}, "highest", None),
         ("rela_2threads", "ReLA, UTD 1 (defaults), 2 torch threads", ReLA, {}, "highest", 2),
         # The same UTD ratio, the updates run 4 at a time every 4 env steps (SB3's train_freq /
@@ -226,7 +224,7 @@ def main(argv: list[str] | None = None) -> str:
         torch.set_float32_matmul_precision(precision)
         torch.set_num_threads(threads or args.threads)
         rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key], args.windows)
-        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached", "rela_unfused") else "", key=key)
+        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached") else "", key=key)
     torch.set_float32_matmul_precision("highest")
     torch.set_num_threads(args.threads)
 
@@ -240,7 +238,6 @@ def main(argv: list[str] | None = None) -> str:
     }
     rela_rate = rates["rela"]
     cache_gain = rela_rate / rates["rela_uncached"]
-    fused_gain = rela_rate / rates["rela_unfused"]
     batched_gain = rates["rela_tf4_2threads"] / rates["rela_2threads"]
     lines = [
         f"# Env steps per second on `{args.env}`",
@@ -259,7 +256,6 @@ def main(argv: list[str] | None = None) -> str:
         f"- ReLA at UTD 1 (target >= {RELA_TARGET}): "
         + ", ".join(f"{label} {rates[key]:,.1f} ({verdict(rates[key] >= RELA_TARGET)})" for label, key in rela_rows.items()),
         f"- ReLA with / without the cached next-state parts (fp32, same run): **{cache_gain:.2f}x**",
-        f"- ReLA with fused / per-tensor Adam (fp32, same run): **{fused_gain:.2f}x**",
         f"- ReLA with 4 updates every 4 env steps / one every step (UTD 1 both, 2 threads, same run): **{batched_gain:.2f}x**",
         "",
     ]

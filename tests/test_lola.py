@@ -13,7 +13,6 @@ from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.envs import DMCVectorEnv
 from sb3_latent.lola import LatentGaussianPolicy, rloo_advantages, rloo_gradient
-from sb3_latent.lola.lola import batched_policy
 
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
 SHIPPED = (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file()
@@ -103,14 +102,6 @@ def test_lookahead_returns_match_a_manual_rollout(env):
     no_bootstrap = LoLA("BFMPolicy", env, gamma=0.9, bootstrap=False, seed=0, **TINY)
     plain = no_bootstrap.collect_lookahead_returns(np.stack([start, start]), latents, _NoCallback())
     assert not torch.allclose(plain, returns)
-
-
-def test_batched_policy_matches_the_bfm_policy(make_tiny_fb):
-    bfm = make_tiny_fb()
-    act = batched_policy(bfm, 6)
-    obs, z = torch.randn(6, bfm.obs_dim), bfm.sample_z(6)
-    assert isinstance(act, torch.jit.ScriptModule)  # the fast path, not the eager fallback
-    torch.testing.assert_close(act(obs, z), bfm.act(obs, z, deterministic=True), rtol=1e-5, atol=1e-5)
 
 
 class _NoCallback:

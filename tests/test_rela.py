@@ -180,8 +180,8 @@ def test_z_changes_only_through_the_actor_step(bfm):
 
 
 def test_training_mode_reaches_every_actor_and_critic_module(bfm):
-    """set_training_mode sets the flag of every module of the actor and the critic, as
-    nn.Module.train() would, for both adaptation modes; the critic targets stay in eval mode."""
+    """set_training_mode sets the flag of every module of the actor and the critic, for both
+    adaptation modes; the critic targets stay in eval mode (as SB3's TD3 policy)."""
     for adapt in ("z", "actor"):
         policy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, adapt=adapt, **FAST).policy
         modules = [*policy.actor.modules(), *policy.critic.modules()]

@@ -12,28 +12,21 @@ import numpy as np
 import pytest
 import torch
 
-from sb3_latent import ReLA, TD3Init
+from sb3_latent import ReLA
 from sb3_latent.bfm import load_pretrained
 
 TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
-SMALL = dict(batch_size=32, seed=0)
 pytestmark = pytest.mark.usefixtures("needs_shipped_model")
 
 #: Algorithms that train a copy of the BFM actor, theirs to save.
 ACTOR_COPIES = ("rela-a", "td3-i", "wsrl", "wsrl-r")
-#: Algorithms whose policy is sb3_latent's (Adam fused by default); LoLA and TD3-z use SB3's.
-FUSED = ("rela", "rela-a", "td3-i", "wsrl", "wsrl-r")
 
 
 def zipped_tensors(archive: zipfile.ZipFile) -> list[torch.Tensor]:
     """The tensors of the policy's state dict inside an SB3 zip."""
     with archive.open("policy.pth") as f:
         return list(torch.load(f, weights_only=True).values())
-
-
-def fused(model) -> list[bool | None]:
-    return [model.actor.optimizer.param_groups[0]["fused"], model.critic.optimizer.param_groups[0]["fused"]]
 
 
 def test_save_load_on_the_shipped_model(algo_name, shipped_algos, tmp_path):
@@ -47,8 +40,6 @@ def test_save_load_on_the_shipped_model(algo_name, shipped_algos, tmp_path):
 
     loaded = type(model).load(tmp_path / "model.zip", env=gym.make(LATENT if name in ("lola", "td3-z") else TASK))
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], action)
-    if name in FUSED:
-        assert fused(model) == fused(loaded) == [True, True]
 
     # Only what adaptation learns is saved: the BFM is neither pickled into the zip's data
     # nor copied into the policy's weights (apart from the actor copy some algorithms train).
@@ -77,12 +68,6 @@ def test_a_zip_of_another_algorithm_is_named(tmp_path, shipped_algos):
         LoLA.load(tmp_path / "rela.zip")
     with pytest.raises(ValueError, match="lola.zip.*LatentGaussianPolicy"):
         ReLA.load(tmp_path / "lola.zip")
-
-
-@pytest.mark.parametrize("cls", [ReLA, TD3Init])
-def test_sb3_per_tensor_adam_on_request(cls):
-    model = cls("BFMPolicy", TASK, policy_kwargs={"optimizer_kwargs": {}}, **SMALL)
-    assert fused(model) == [None, None]
 
 
 @pytest.mark.parametrize("name", ["lola", "rela", "td3-i"])

@@ -10,7 +10,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.td3.policies import TD3Policy
 
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH, BFMActor, default_optimizer_kwargs
+from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH, BFMActor
 
 
 class ZeroShotTD3Policy(TD3Policy):
@@ -22,8 +22,7 @@ class ZeroShotTD3Policy(TD3Policy):
     :param actor_embedding_dim: embedding width of the BFM actor.
     :param net_arch: the critic's hidden layers (default 2x1024, paper appendix); the
         actor's architecture is the BFM's.
-    :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`;
-        ``optimizer_kwargs`` defaults to ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
+    :param kwargs: the other arguments of :class:`~stable_baselines3.td3.policies.TD3Policy`.
     """
 
     actor: BFMActor
@@ -41,8 +40,6 @@ class ZeroShotTD3Policy(TD3Policy):
         **kwargs: Any,
     ) -> None:
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
-        optimizer_class = kwargs.setdefault("optimizer_class", th.optim.Adam)
-        kwargs["optimizer_kwargs"] = default_optimizer_kwargs(optimizer_class, kwargs.get("optimizer_kwargs"))
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs)
         self.register_buffer("z_r", th.zeros(z_dim))
 

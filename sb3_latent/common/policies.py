@@ -22,15 +22,6 @@ from sb3_latent.bfm.two_tower import TwoTowerBFM
 SCRATCH_CRITIC_ARCH = [1024, 1024]
 
 
-def default_optimizer_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
-    """Adam's fused kernel unless other arguments are given, as the BFM trainers use: the same
-    update as SB3's default per-tensor loop, in one kernel per parameter group (measured side
-    by side in ``benchmarks/fps.py``)."""
-    if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
-        return {"fused": True}
-    return optimizer_kwargs
-
-
 def attach_bfm(module: nn.Module, bfm: BaseBFM) -> None:
     """Keep a reference to ``bfm`` on ``module`` without registering it as a submodule."""
     object.__setattr__(module, "_bfm", bfm)

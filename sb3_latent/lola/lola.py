@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 import time
-import warnings
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -89,51 +87,6 @@ class VisitedStates:
         return self.states[np.random.randint(self.size, size=n)]
 
 
-class _DeterministicPolicy(th.nn.Module):
-    """``bfm.act(obs, z, deterministic=True)`` as a module, so that tracing records the BFM's
-    weights as parameters (shared, not copied) even when they require grad."""
-
-    def __init__(self, bfm: BaseBFM) -> None:
-        super().__init__()
-        self.bfm = bfm
-
-    def forward(self, obs: th.Tensor, z: th.Tensor) -> th.Tensor:
-        return self.bfm.act(obs, z, deterministic=True)
-
-
-def batched_policy(bfm: BaseBFM, n: int) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
-    """The deterministic ``pi_z(s)`` of a batch of ``n`` (observations ``[n, obs_dim]``, latents
-    ``[n, d]``): ``bfm.act`` traced once for that shape, then frozen and passed through
-    ``torch.jit.optimize_for_inference``; ``bfm.act`` itself where a model cannot be traced.
-
-    At LoLA's batch sizes the eager call is dominated by per-op overhead: tracing cuts it by a
-    third to a half, and freezing (the weights become constants: the BFM is frozen during
-    adaptation) with the inference passes by another quarter. The outputs match ``bfm.act`` up
-    to float rounding (about 1e-6). The trace goes through a module holding the BFM, so a model
-    whose weights still require grad (one built in memory rather than loaded) is traced too.
-    """
-
-    def act(obs: th.Tensor, z: th.Tensor) -> th.Tensor:
-        return bfm.act(obs, z, deterministic=True)
-
-    example = (th.zeros(n, bfm.obs_dim, device=bfm.device), bfm.project_z(th.ones(n, bfm.z_dim, device=bfm.device)))
-    try:
-        with warnings.catch_warnings(), th.no_grad():
-            warnings.simplefilter("ignore", th.jit.TracerWarning)
-            # torch >= 2.10 marks jit.trace deprecated; it has no cheap replacement on CPU
-            # yet (torch.compile needs a compiler and seconds of warm-up, and was no faster here).
-            warnings.simplefilter("ignore", DeprecationWarning)
-            traced = th.jit.trace(_DeterministicPolicy(bfm), example, check_trace=False)
-    except RuntimeError:
-        return act
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            return th.jit.optimize_for_inference(th.jit.freeze(traced.eval()))
-    except RuntimeError:
-        return traced
-
-
 @dataclass
 class _Task:
     """What LoLA takes from its latent env (never saved: rebuilt from the env)."""
@@ -142,7 +95,6 @@ class _Task:
     w_r: th.Tensor
     z_r: th.Tensor
     gamma: float
-    act: Callable[[th.Tensor, th.Tensor], th.Tensor]
     rollout_env: gym.vector.VectorEnv
     visited: VisitedStates
 
@@ -310,7 +262,6 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             w_r=th.as_tensor(latent_env.w_r, device=bfm.device),
             z_r=th.as_tensor(latent_env.z_r, device=self.device),
             gamma=bfm.config.discount if self.gamma is None else self.gamma,
-            act=batched_policy(bfm, self.n_trajectories),
             rollout_env=rollout_env,
             visited=VisitedStates(self.buffer_size, states.shape[1]),
         )
@@ -369,10 +320,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         store_step = np.random.randint(1, self.lookahead_horizon + 1)
         device = bfm.device
         for step in range(1, self.lookahead_horizon + 1):
-            # inference_mode rather than no_grad: skipping autograd's version and view tracking cuts
-            # a quarter of the cost of this small batched forward, the largest cost of a step.
-            with th.inference_mode():
-                action = task.act(th.from_numpy(obs).to(device), z).cpu().numpy()
+            action = bfm.act(th.from_numpy(obs).to(device), z, deterministic=True).cpu().numpy()
             obs, reward, _, _, _ = task.rollout_env.step(action)
             returns += discount * reward
             discount *= task.gamma

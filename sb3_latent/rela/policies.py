@@ -19,7 +19,7 @@ from torch import nn
 
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.nn import SoftUpdate, project_to_sphere
-from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH, BFMActor, attach_bfm, attached_bfm, default_optimizer_kwargs
+from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH, BFMActor, attach_bfm, attached_bfm
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -101,8 +101,7 @@ class ResidualLatentPolicy(BasePolicy):
     :param n_critics: number of critic heads (TD3: 2).
     :param activation_fn: activation of the critic MLPs.
     :param optimizer_class: optimiser of the actor and the critic.
-    :param optimizer_kwargs: extra optimiser arguments (besides the learning rate); default
-        ``{"fused": True}`` for Adam (:func:`default_optimizer_kwargs`).
+    :param optimizer_kwargs: extra optimiser arguments (besides the learning rate).
     :param normalize_images: SB3's flag, kept so that :meth:`save` / :meth:`load` of the policy
         alone round-trip (the observations here are never images).
     """
@@ -134,7 +133,7 @@ class ResidualLatentPolicy(BasePolicy):
             observation_space,
             action_space,
             optimizer_class=optimizer_class,
-            optimizer_kwargs=default_optimizer_kwargs(optimizer_class, optimizer_kwargs),
+            optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
             squash_output=True,
         )
@@ -157,11 +156,8 @@ class ResidualLatentPolicy(BasePolicy):
         self.critic_target = self._make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.set_training_mode(False)
-        # Gathered once: the Polyak step and the actor step's requires_grad switches run at every
-        # update, the training-mode switch at every env step (a module added after _build would
-        # be missed by the latter).
+        # Gathered once: the Polyak step and the actor step's requires_grad switches run at every update.
         self.critic_parameters = list(self.critic.parameters())
-        self._mode_modules = [*self.actor.modules(), *self.critic.modules()]
         self.critic_soft_update = SoftUpdate((self.critic_target, self.critic))
         self.actor.optimizer = self.optimizer_class(self.actor.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
@@ -341,11 +337,7 @@ class ResidualLatentPolicy(BasePolicy):
         return self.actor(observation)
 
     def set_training_mode(self, mode: bool) -> None:
-        # SB3 calls this before every action and every update, so the mode flips twice per env
-        # step: rather than nn.Module.train(), which recurses through the module tree at each
-        # call, the flags of the actor's and the critic's modules (gathered once in _build) are
-        # set directly.
-        if mode != self.training:
-            for module in self._mode_modules:
-                module.training = mode
-            self.training = mode
+        """As SB3's TD3 policy: the actor and the critic switch, the critic targets stay in eval mode."""
+        self.actor.set_training_mode(mode)
+        self.critic.set_training_mode(mode)
+        self.training = mode
