@@ -12,7 +12,9 @@ Workloads:
 - ``fb``: FB updates/s at issue 3's comparison config (batch 512, hidden 256, towers 128,
   B 256, d = 100, pointmass dims) on random transitions;
 - ``rela``: ReLA's ``learn`` env steps/s at UTD 1 with its defaults on the shipped pointmass
-  model, after 100 warm-up steps.
+  model, after 100 warm-up steps;
+- ``lola``: LoLA's ``learn`` env steps/s with its defaults on the shipped pointmass model, after
+  one warm-up update.
 
 Usage::
 
@@ -34,7 +36,8 @@ PROLOGUE = r"""
 import sys, time, pathlib, torch
 sys.path.insert(0, sys.argv[1])
 import sb3_latent
-assert pathlib.Path(sb3_latent.__file__).resolve().is_relative_to(pathlib.Path(sys.argv[1]).resolve()), f"imported {sb3_latent.__file__}, not the checkout {sys.argv[1]}"
+checkout = pathlib.Path(sys.argv[1]).resolve()
+assert pathlib.Path(sb3_latent.__file__).resolve().is_relative_to(checkout), f"imported {sb3_latent.__file__}, not {checkout}"
 torch.set_num_threads(1)
 """
 
@@ -48,7 +51,9 @@ import numpy as np
 from sb3_latent.bfm import OfflineReplay
 from sb3_latent.bfm.train import MODELS
 model_cls, trainer_cls = MODELS["fb"]
-config = dataclasses.replace(model_cls.config_class.preset("cpu"), z_dim=100, hidden_dim=256, embedding_dim=128, backward_hidden_dim=256, batch_size=512)
+config = dataclasses.replace(
+    model_cls.config_class.preset("cpu"), z_dim=100, hidden_dim=256, embedding_dim=128, backward_hidden_dim=256, batch_size=512
+)
 rng, n = np.random.default_rng(0), 100_000
 replay = OfflineReplay(rng.uniform(-0.3, 0.3, (n, 4)).astype(np.float32), rng.uniform(-1, 1, (n, 2)).astype(np.float32),
                        rng.uniform(-0.3, 0.3, (n, 4)).astype(np.float32), np.ones(n, np.float32))
@@ -69,6 +74,15 @@ model.learn(100)
 start = time.perf_counter()
 model.learn(1500, reset_num_timesteps=False)
 print(1500 / (time.perf_counter() - start))
+""",
+    "lola": PROLOGUE
+    + r"""
+from sb3_latent import LoLA
+model = LoLA("BFMPolicy", "sb3_latent/pointmass_maze-reach_top_left-latent-v0", seed=0)
+model.learn(2500)
+start = time.perf_counter()
+model.learn(50_000, reset_num_timesteps=False)
+print(50_000 / (time.perf_counter() - start))
 """,
 }
 
@@ -94,7 +108,9 @@ def run_pair(workload: str, base: Path, new: Path, cores: tuple[int, int]) -> di
 
 
 def main(argv: list[str] | None = None) -> float:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--base", required=True, help="root of the checkout to compare against")
     parser.add_argument("--new", default=".", help="root of the checkout being measured")
     parser.add_argument("--workload", choices=sorted(WORKLOADS), required=True)
@@ -109,14 +125,19 @@ def main(argv: list[str] | None = None) -> float:
     if shutil.which("taskset") is None:
         parser.error("taskset (util-linux) is needed to pin each version to its own core")
     if not {0, 1} <= os.sched_getaffinity(0):
-        parser.error(f"the two versions run at once on cores 0 and 1; this process may only use cores {sorted(os.sched_getaffinity(0))}")
+        parser.error(
+            f"the two versions run at once on cores 0 and 1; this process may only use cores {sorted(os.sched_getaffinity(0))}"
+        )
     ratios = []
     for repeat in range(args.repeats):
         rates = run_pair(args.workload, base, new, (0, 1) if repeat % 2 == 0 else (1, 0))
         ratios.append(rates["new"] / rates["base"])
-        print(f"pair {repeat + 1}: base {rates['base']:.1f}/s, new {rates['new']:.1f}/s, new/base {ratios[-1]:.3f}", flush=True)
+        print(
+            f"pair {repeat + 1}: base {rates['base']:.1f}/s, new {rates['new']:.1f}/s, new/base {ratios[-1]:.3f}", flush=True
+        )
     median = statistics.median(ratios)
-    print(f"{args.workload}: new/base median {median:.3f} over {args.repeats} pairs (min {min(ratios):.3f}, max {max(ratios):.3f})")
+    spread = f"min {min(ratios):.3f}, max {max(ratios):.3f}"
+    print(f"{args.workload}: new/base median {median:.3f} over {args.repeats} pairs ({spread})")
     return median
 
 

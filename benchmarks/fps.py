@@ -63,10 +63,12 @@ def hold_buffer(env_id: str, episodes: int = 3, seed: int = 0) -> InferenceBuffe
         while not done:
             action = explorer.act(obs)
             next_obs, _, terminated, truncated, _ = env.step(action)
-            for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+            for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=True):
                 rows[name].append(value)
             obs, done = next_obs, terminated or truncated
-    return InferenceBuffer(**{name: np.asarray(v, dtype=np.float64 if name == "next_physics" else np.float32) for name, v in rows.items()})
+    return InferenceBuffer(
+        **{name: np.asarray(v, dtype=np.float64 if name == "next_physics" else np.float32) for name, v in rows.items()}
+    )
 
 
 def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
@@ -80,7 +82,9 @@ def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
         return load_bfm(path), f"checkpoint `{path}`"
     env = gym.make(env_id)
     torch.manual_seed(0)
-    bfm = FBModel(env.observation_space.shape[0], env.action_space.shape[0], FBConfig(), domain=parse_env_id(env_id)[0], preset="cpu")
+    bfm = FBModel(
+        env.observation_space.shape[0], env.action_space.shape[0], FBConfig(), domain=parse_env_id(env_id)[0], preset="cpu"
+    )
     bfm.set_inference_buffer(hold_buffer(env_id))
     bfm.eval().requires_grad_(False)  # as a loaded checkpoint is
     return bfm, "untrained `FBModel(4, 2, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer"
@@ -171,9 +175,13 @@ def parse_steps(items: list[str]) -> dict[str, int]:
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--env", default=DEFAULT_ENV, help="task id")
-    parser.add_argument("--bfm", default=None, help="BFM checkpoint folder (default: the shipped model, else an untrained cpu-preset FB)")
+    parser.add_argument(
+        "--bfm", default=None, help="BFM checkpoint folder (default: the shipped model, else an untrained cpu-preset FB)"
+    )
     parser.add_argument("--steps", nargs="*", default=[], metavar="KEY=N", help=f"env steps per row, defaults {DEFAULT_STEPS}")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--windows", type=int, default=3, help="timed windows per row (the row reports the median)")
@@ -200,22 +208,39 @@ def main(argv: list[str] | None = None) -> str:
 
     lola = LoLA("BFMPolicy", BFMLatentEnv(args.env, bfm), seed=0)
     lola_rate, n = timed_learn(lola, steps["lola"], WARMUP_STEPS["lola"], args.windows)
-    row(f"LoLA (defaults: {lola.n_trajectories} trajectories x {lola.lookahead_horizon} steps per update)", n, lola_rate, f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single")
+    row(
+        f"LoLA (defaults: {lola.n_trajectories} trajectories x {lola.lookahead_horizon} steps per update)",
+        n,
+        lola_rate,
+        f">= {LOLA_TARGET:,} and >= {LOLA_RAW_RATIO_TARGET}x raw single",
+    )
 
     medium = ", fp32 matmuls in bf16 (`torch.set_float32_matmul_precision('medium')`)"
     # (key, label, algorithm, constructor arguments, fp32 matmul precision, torch threads or None for --threads)
     for key, name, algo, kwargs, precision, threads in (
         ("rela", "ReLA, UTD 1 (defaults: batch 256, policy_delay 1)", ReLA, {}, "highest", None),
-        ("rela_uncached", "ReLA, UTD 1 (defaults), next-state parts recomputed at every update (`cache_next_state_parts=False`)",
-         ReLA, {"replay_buffer_kwargs": {"cache_next_state_parts": False}}, "highest", None),
+        (
+            "rela_uncached",
+            "ReLA, UTD 1 (defaults), next-state parts recomputed at every update (`cache_next_state_parts=False`)",
+            ReLA,
+            {"replay_buffer_kwargs": {"cache_next_state_parts": False}},
+            "highest",
+            None,
+        ),
         ("rela_pd4", "ReLA, UTD 1, policy_delay 4 (batch 256)", ReLA, {"policy_delay": 4}, "highest", None),
         ("rela_2threads", "ReLA, UTD 1 (defaults), 2 torch threads", ReLA, {}, "highest", 2),
         # The same UTD ratio, the updates run 4 at a time every 4 env steps (SB3's train_freq /
         # gradient_steps): 4 times fewer switches between collecting and training, each of which
         # starts on code and data the other has pushed out of the cache. Compared with
         # rela_2threads in the summary below.
-        ("rela_tf4_2threads", "ReLA, UTD 1 as 4 updates every 4 env steps (`train_freq=4, gradient_steps=4`), 2 torch threads",
-         ReLA, {"train_freq": 4, "gradient_steps": 4}, "highest", 2),
+        (
+            "rela_tf4_2threads",
+            "ReLA, UTD 1 as 4 updates every 4 env steps (`train_freq=4, gradient_steps=4`), 2 torch threads",
+            ReLA,
+            {"train_freq": 4, "gradient_steps": 4},
+            "highest",
+            2,
+        ),
         ("rela_medium", "ReLA, UTD 1 (defaults)" + medium, ReLA, {}, "medium", None),
         ("rela_medium_2threads", "ReLA, UTD 1 (defaults)" + medium + ", 2 torch threads", ReLA, {}, "medium", 2),
         ("td3i", "TD3(I) (`TD3Init`, defaults: batch 256, 2x1024 critic)", TD3Init, {}, "highest", None),
@@ -223,8 +248,16 @@ def main(argv: list[str] | None = None) -> str:
     ):
         torch.set_float32_matmul_precision(precision)
         torch.set_num_threads(threads or args.threads)
-        rate, n = timed_learn(algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key], args.windows)
-        row(name, n, rate, f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached") else "", key=key)
+        rate, n = timed_learn(
+            algo("BFMPolicy", args.env, bfm=bfm, seed=0, **kwargs), steps[key], WARMUP_STEPS[key], args.windows
+        )
+        row(
+            name,
+            n,
+            rate,
+            f">= {RELA_TARGET}" if key.startswith("rela") and key not in ("rela_pd4", "rela_uncached") else "",
+            key=key,
+        )
     torch.set_float32_matmul_precision("highest")
     torch.set_num_threads(args.threads)
 
@@ -233,8 +266,11 @@ def main(argv: list[str] | None = None) -> str:
 
     ratio = lola_rate / raw
     rela_rows = {
-        "fp32": "rela", "fp32, 2 threads": "rela_2threads", "fp32, 2 threads, 4 updates every 4 steps": "rela_tf4_2threads",
-        "bf16 matmuls": "rela_medium", "bf16 matmuls, 2 threads": "rela_medium_2threads",
+        "fp32": "rela",
+        "fp32, 2 threads": "rela_2threads",
+        "fp32, 2 threads, 4 updates every 4 steps": "rela_tf4_2threads",
+        "bf16 matmuls": "rela_medium",
+        "bf16 matmuls, 2 threads": "rela_medium_2threads",
     }
     rela_rate = rates["rela"]
     cache_gain = rela_rate / rates["rela_uncached"]
@@ -251,7 +287,8 @@ def main(argv: list[str] | None = None) -> str:
         "|---|---:|---:|---|",
         *(f"| {name} | {n:,} | {rate:,.1f} | {target} |" for name, n, rate, target in rows),
         "",
-        f"- LoLA / raw single env: **{ratio:.2f}x** (target >= {LOLA_RAW_RATIO_TARGET}x: {verdict(ratio >= LOLA_RAW_RATIO_TARGET)})",
+        f"- LoLA / raw single env: **{ratio:.2f}x** "
+        f"(target >= {LOLA_RAW_RATIO_TARGET}x: {verdict(ratio >= LOLA_RAW_RATIO_TARGET)})",
         f"- LoLA: {lola_rate:,.0f} steps/s (target >= {LOLA_TARGET:,}: {verdict(lola_rate >= LOLA_TARGET)})",
         f"- ReLA at UTD 1 (target >= {RELA_TARGET}): "
         + ", ".join(f"{label} {rates[key]:,.1f} ({verdict(rates[key] >= RELA_TARGET)})" for label, key in rela_rows.items()),

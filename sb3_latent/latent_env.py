@@ -1,4 +1,4 @@
-"""The latent env: a task env whose action is the latent z of a frozen BFM (README.md, "Latent env").
+"""The latent env: a task env whose action is the latent z of a frozen BFM.
 
 One step of :class:`BFMLatentEnv` runs the BFM policy pi_z for one step of the task env, so
 any SB3 algorithm with a Box action space searches the latent space directly (TD3 on this env
@@ -35,7 +35,9 @@ def register_latent_envs() -> None:
             latent_id = latent_env_id(domain, task)
             if latent_id not in gym.registry:
                 # No step limit here: the wrapped task env truncates its episodes itself.
-                gym.register(id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)})
+                gym.register(
+                    id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)}
+                )
 
 
 def _task_env_id(task_env: gym.Env) -> str:
@@ -68,7 +70,7 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
 
     At construction the task reward is relabelled over the BFM's inference buffer to give
     the reward weights ``w_r`` (regression scale, for value estimates ``psi^T w_r``) and the
-    zero-shot latent ``z_r = project(w_r)`` (README.md, "Two vectors").
+    zero-shot latent ``z_r = project(w_r)``.
 
     :param task_env: a task env, or its id (e.g. ``"sb3_latent/pointmass_maze-reach_top_left-v0"``).
     :param bfm: a BFM, the path of a checkpoint folder, the name of a shipped model (e.g.
@@ -154,7 +156,10 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float32)
         if action.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {action.shape}, expected {self.action_space.shape}: a latent of the BFM's z_dim {self.bfm.z_dim}")
+            raise ValueError(
+                f"action has shape {action.shape}, expected {self.action_space.shape}: "
+                f"a latent of the BFM's z_dim {self.bfm.z_dim}"
+            )
         z = self.bfm.project_z(action)
         env_action = self.bfm.act(self._obs[None], z, deterministic=True)[0].cpu().numpy()
         if self.action_noise > 0:

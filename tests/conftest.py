@@ -49,7 +49,7 @@ def tiny_fb(seed: int = 0, obs_dim: int = 4, start: str = "task") -> FBModel:
     for _ in range(50):
         action = rng.uniform(-1, 1, size=(8, 2)).astype(np.float32)
         next_obs, *_ = envs.step(action)
-        for name, value in zip(InferenceBuffer.field_names(), (obs, action, next_obs, envs.get_state())):
+        for name, value in zip(InferenceBuffer.field_names(), (obs, action, next_obs, envs.get_state()), strict=True):
             rows[name].append(value)
         obs = next_obs
     envs.close()

@@ -42,7 +42,7 @@ def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bf
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(300)
     assert model._n_updates == 300
-    assert all(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    assert all(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
     assert_same_state(before, bfm.state_dict())
     assert "adaptation/cos_sim_zr" in model.logger.name_to_value
 
@@ -85,7 +85,7 @@ def test_rela_a_trains_actor_weights_with_the_residual_critic(bfm, tmp_path, cls
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(300)
     assert model._n_updates == 200
-    assert any(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
     np.testing.assert_array_equal(model.z, model.z_r)  # the latent input stays z_r
     assert_same_state(before, bfm.state_dict())
     obs = np.stack([model.observation_space.sample() for _ in range(8)])

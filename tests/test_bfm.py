@@ -94,7 +94,9 @@ def test_save_load_round_trip(tmp_path):
     loaded = FBModel.load(tmp_path / "ckpt")
     obs, z = torch.rand(5, OBS_DIM), model.sample_z(5)
     assert torch.equal(loaded.act(obs, z), model.act(obs, z))
-    assert torch.equal(loaded.successor_features(obs, loaded.act(obs, z), z), model.successor_features(obs, model.act(obs, z), z))
+    assert torch.equal(
+        loaded.successor_features(obs, loaded.act(obs, z), z), model.successor_features(obs, model.act(obs, z), z)
+    )
     for name in InferenceBuffer.field_names():
         np.testing.assert_array_equal(getattr(loaded.inference_buffer, name), getattr(model.inference_buffer, name))
     config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
@@ -182,8 +184,12 @@ def test_missing_field_is_named(checkpoint, field):
 
 @pytest.mark.parametrize(
     "field, value, message",
-    [("obs_dim", "4", "field 'obs_dim' is '4', expected a positive int"), ("kind", ["fb"], "field 'kind' is \\['fb'\\], expected a str"),
-     ("z_dim", 0, "field 'z_dim' is 0, expected a positive int"), ("config.hidden_dim", "256", "field 'config.hidden_dim' is '256', expected a int")],
+    [
+        ("obs_dim", "4", "field 'obs_dim' is '4', expected a positive int"),
+        ("kind", ["fb"], "field 'kind' is \\['fb'\\], expected a str"),
+        ("z_dim", 0, "field 'z_dim' is 0, expected a positive int"),
+        ("config.hidden_dim", "256", "field 'config.hidden_dim' is '256', expected a int"),
+    ],
 )
 def test_wrongly_typed_field_is_named(checkpoint, field, value, message):
     config = json.loads((checkpoint / "config.json").read_text())
@@ -339,7 +345,9 @@ def test_project_to_cap_moves_only_latents_outside_the_cap():
     # On the great circle through the centre and z: the part orthogonal to the centre keeps its direction.
     orthogonal = projected.clone()
     orthogonal[0] = 0.0
-    np.testing.assert_allclose(orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6)
+    np.testing.assert_allclose(
+        orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6
+    )
 
 
 @pytest.mark.parametrize("pessimism", [0.0, 1.0])
@@ -371,7 +379,7 @@ def test_ensemble_layer_norm_applies_each_members_affine_parameters():
     torch.testing.assert_close(out, literal)
     upstream = torch.randn_like(out)
     grads = torch.autograd.grad(out, (x, norm.weight, norm.bias), upstream)
-    for grad, literal_grad in zip(grads, torch.autograd.grad(literal, (x, norm.weight, norm.bias), upstream)):
+    for grad, literal_grad in zip(grads, torch.autograd.grad(literal, (x, norm.weight, norm.bias), upstream), strict=True):
         torch.testing.assert_close(grad, literal_grad)
 
 
@@ -424,7 +432,9 @@ def test_fb_loss_assembly_matches_the_literal_formula(replay, target_pessimism):
     model, n = trainer.model, 16
     with torch.no_grad():
         backward = model.backward_net(batch.next_obs)
-        z = torch.where(noise["use_goal"], project_to_sphere(backward[noise["goal_rows"]]), project_to_sphere(noise["z_prior"]))
+        z = torch.where(
+            noise["use_goal"], project_to_sphere(backward[noise["goal_rows"]]), project_to_sphere(noise["z_prior"])
+        )
         smoothing = (noise["target_noise"] * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
         next_action = (model.actor(batch.next_obs, z) + smoothing).clamp(-1, 1)
         heads = trainer.target_forward(batch.next_obs, next_action, z) @ trainer.target_backward(batch.next_obs).T

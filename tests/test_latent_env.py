@@ -63,7 +63,7 @@ def test_state_pass_through(tiny_fb_path):
     obs, _ = env.reset(options={"state": state})
     np.testing.assert_array_equal(env.get_state(), state)
     again = [env.step(env.z_r_action)[:2] for _ in range(5)]
-    for (obs_a, rew_a), (obs_b, rew_b) in zip(after, again):
+    for (obs_a, rew_a), (obs_b, rew_b) in zip(after, again, strict=True):
         np.testing.assert_array_equal(obs_a, obs_b)
         assert rew_a == rew_b
 
@@ -99,7 +99,9 @@ def test_shipped_model_is_the_default():
     env.step(env.unwrapped.z_r_action)
 
 
-@pytest.mark.skipif(not (PRETRAINED_DIR / "pointmass_maze_hilp" / "config.json").is_file(), reason="needs the shipped HILP model")
+@pytest.mark.skipif(
+    not (PRETRAINED_DIR / "pointmass_maze_hilp" / "config.json").is_file(), reason="needs the shipped HILP model"
+)
 def test_a_shipped_model_by_name(tmp_path, monkeypatch, make_tiny_fb):
     """bfm= takes a shipped model's name; a folder of that name in the working directory wins."""
     env = gym.make(LATENT, bfm="pointmass_maze_hilp")

@@ -13,6 +13,7 @@ from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.envs import DMCVectorEnv
 from sb3_latent.lola import LatentGaussianPolicy, rloo_advantages, rloo_gradient
+from sb3_latent.lola.lola import batched_policy
 
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
 SHIPPED = (PRETRAINED_DIR / "pointmass_maze_fb" / "config.json").is_file()
@@ -38,7 +39,8 @@ def test_rloo_gradient_is_unbiased():
     exact gradients are -2 (mu - z*) for mu and -2 sigma^2 for log sigma."""
     torch.manual_seed(0)
     d, m, k = 3, 100_000, 5
-    mean, log_std, target = torch.tensor([0.5, -1.0, 2.0]), torch.log(torch.tensor([0.3, 0.5, 1.0])), torch.tensor([1.0, 0.0, 1.5])
+    mean, target = torch.tensor([0.5, -1.0, 2.0]), torch.tensor([1.0, 0.0, 1.5])
+    log_std = torch.log(torch.tensor([0.3, 0.5, 1.0]))
     latents = mean + log_std.exp() * torch.randn(m, k, d, dtype=torch.float64)
     returns = -(latents - target).square().sum(-1)
     exact_mean, exact_log_std = -2 * (mean - target), -2 * log_std.exp().square()
@@ -91,7 +93,7 @@ def test_lookahead_returns_match_a_manual_rollout(env):
     start = task.unwrapped.get_state()
     latents = model.policy.sample_latents(2, 2)
     returns = model.collect_lookahead_returns(np.stack([start, start]), latents, _NoCallback())
-    for model_return, z in zip(returns.reshape(-1), bfm.project_z(latents.reshape(4, 8))):
+    for model_return, z in zip(returns.reshape(-1), bfm.project_z(latents.reshape(4, 8)), strict=True):
         obs, _ = task.reset(options={"state": start})
         expected = 0.0
         for t in range(10):
@@ -102,6 +104,14 @@ def test_lookahead_returns_match_a_manual_rollout(env):
     no_bootstrap = LoLA("BFMPolicy", env, gamma=0.9, bootstrap=False, seed=0, **TINY)
     plain = no_bootstrap.collect_lookahead_returns(np.stack([start, start]), latents, _NoCallback())
     assert not torch.allclose(plain, returns)
+
+
+def test_batched_policy_matches_the_bfm_policy(make_tiny_fb):
+    bfm = make_tiny_fb()
+    act = batched_policy(bfm, 6)
+    obs, z = torch.randn(6, bfm.obs_dim), bfm.sample_z(6)
+    assert isinstance(act, torch.jit.ScriptModule)  # the fast path, not the eager fallback
+    torch.testing.assert_close(act(obs, z), bfm.act(obs, z, deterministic=True), rtol=1e-5, atol=1e-5)
 
 
 class _NoCallback:
@@ -208,7 +218,8 @@ def test_update_is_a_gradient_ascent_step(env, learn_std):
     log sigma <- log sigma + lr * g_sigma, with (g_mu, g_sigma) the RLOO estimate: ascent on
     the return, not descent."""
     lr = 0.05
-    model = LoLA("BFMPolicy", env, seed=0, learning_rate=lr, policy_kwargs={"optimizer_class": torch.optim.SGD, "learn_std": learn_std}, **TINY)
+    policy_kwargs = {"optimizer_class": torch.optim.SGD, "learn_std": learn_std}
+    model = LoLA("BFMPolicy", env, seed=0, learning_rate=lr, policy_kwargs=policy_kwargs, **TINY)
     policy = model.policy
     mu, log_std = policy.mu.detach().clone(), policy.log_std.detach().clone()
     latents = policy.sample_latents(2, 2)

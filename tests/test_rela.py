@@ -97,7 +97,9 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
         residual = model.critic(obs, action)[0]
         model.policy.set_training_mode(False)
         predicted, _ = model.predict(obs.numpy(), deterministic=True)
-    np.testing.assert_allclose(predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6)  # float32 rounding of two matmul paths
+    np.testing.assert_allclose(
+        predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6
+    )  # float32 rounding of two matmul paths
     assert residual.shape == (16, 1)
 
 
@@ -113,14 +115,16 @@ def test_zero_shot_vectors_use_the_rewards_the_env_gave(bfm):
     for _ in range(400):
         action = rng.uniform(-1, 1, 2).astype(np.float32)
         next_obs, reward, *_ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=True):
             rows[name].append(value)
         rewards.append(reward)
         obs = next_obs
     assert np.count_nonzero(rewards) > 10  # the start room's target: some reward to regress
     torch.manual_seed(0)
     bfm = FBModel(4, 2, bfm.config, domain="pointmass_maze", preset="cpu")
-    bfm.set_inference_buffer(InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()}))
+    bfm.set_inference_buffer(
+        InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()})
+    )
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST)
     with torch.no_grad():
         expected = bfm.reward_weights(np.asarray(rows["next_observation"], np.float32), np.asarray(rewards, np.float32))
@@ -135,8 +139,16 @@ def test_one_update_is_algorithm_1(bfm):
     first step along the gradient of E[psi(s', pi_z(s'), z_r)^T w_r + Q_res_1(s', pi_z(s'))]
     (ascent, under the critic just updated), then back onto the sphere."""
     lr = 1e-2
-    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=lr, warm_start_steps=64, target_policy_noise=0.0,
-                 action_noise=noise(), **FAST)
+    model = ReLA(
+        "BFMPolicy",
+        ENV_ID,
+        bfm=bfm,
+        learning_rate=lr,
+        warm_start_steps=64,
+        target_policy_noise=0.0,
+        action_noise=noise(),
+        **FAST,
+    )
     model.learn(64)  # the warm start: transitions, no update
     assert model._n_updates == 0
     data = model.replay_buffer.sample(32)
@@ -146,10 +158,13 @@ def test_one_update_is_algorithm_1(bfm):
     with torch.no_grad():
         next_actions = bfm.act(data.next_observations, z_old)
         next_q = torch.minimum(*model.critic_target(data.next_observations, next_actions)) + bfm.q_value(
-            data.next_observations, next_actions, z_r, w_r).unsqueeze(-1)
+            data.next_observations, next_actions, z_r, w_r
+        ).unsqueeze(-1)
         target = data.rewards + gamma * (1 - data.dones) * next_q
         base = bfm.q_value(data.observations, data.actions, z_r, w_r).unsqueeze(-1)
-        expected_loss = sum(torch.nn.functional.mse_loss(base + q, target) for q in model.critic(data.observations, data.actions))
+        expected_loss = sum(
+            torch.nn.functional.mse_loss(base + q, target) for q in model.critic(data.observations, data.actions)
+        )
 
     model.train(gradient_steps=1, batch_size=32)
     assert model._n_updates == 1
@@ -157,14 +172,20 @@ def test_one_update_is_algorithm_1(bfm):
 
     z = z_old.clone().requires_grad_(True)
     actions = bfm.act(data.next_observations, z)
-    objective = (model.critic.q1_forward(data.next_observations, actions).squeeze(-1) + bfm.q_value(data.next_observations, actions, z_r, w_r)).mean()
+    objective = (
+        model.critic.q1_forward(data.next_observations, actions).squeeze(-1)
+        + bfm.q_value(data.next_observations, actions, z_r, w_r)
+    ).mean()
     (gradient,) = torch.autograd.grad(objective, z)
     adam_first_step = lr * gradient / (gradient.abs() + 1e-8)  # m_hat = g, v_hat = g^2 at step 1
     expected_z = math.sqrt(bfm.z_dim) * torch.nn.functional.normalize(z_old + adam_first_step, dim=0)
     torch.testing.assert_close(model.policy.actor.z.detach(), expected_z, rtol=1e-5, atol=1e-6)
     with torch.no_grad():
         after = bfm.act(data.next_observations, model.policy.actor.z)
-        improved = (model.critic.q1_forward(data.next_observations, after).squeeze(-1) + bfm.q_value(data.next_observations, after, z_r, w_r)).mean()
+        improved = (
+            model.critic.q1_forward(data.next_observations, after).squeeze(-1)
+            + bfm.q_value(data.next_observations, after, z_r, w_r)
+        ).mean()
     assert improved > objective  # the step went up the critic, not down
 
 
@@ -173,7 +194,7 @@ def test_z_changes_only_through_the_actor_step(bfm):
     critic_before = [p.clone() for p in model.critic.parameters()]
     model.learn(100)
     np.testing.assert_array_equal(model.z, model.z_r)  # no actor step yet: z untouched
-    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
     model.policy_delay = 1
     model.learn(5, reset_num_timesteps=False)
     assert not np.array_equal(model.z, model.z_r)
@@ -197,8 +218,8 @@ def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
     target_before = [p.clone() for p in model.critic_target.parameters()]
     model.learn(60)
     np.testing.assert_array_equal(model.z, model.z_r)  # z untouched during the critic warm-up
-    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters()))
-    assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
     model.learn(3, reset_num_timesteps=False)
     assert not np.array_equal(model.z, model.z_r)  # z steps start right after
     with pytest.raises(ValueError, match="critic_warmup_steps"):
@@ -258,7 +279,7 @@ def test_nonfinite_step_is_skipped(bfm):
     model.replay_buffer.next_observations[:size] = np.nan
     model.train(gradient_steps=4, batch_size=16)
     np.testing.assert_array_equal(model.z, z)
-    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters(), strict=True))
     assert np.isfinite(model.z).all()
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 4
     assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 4
@@ -270,7 +291,7 @@ def test_nan_in_rewards_only_skips_the_critic(bfm):
     critic = [p.clone() for p in model.critic.parameters()]
     model.replay_buffer.rewards[: model.replay_buffer.size()] = np.inf
     model.train(gradient_steps=3, batch_size=16)
-    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters(), strict=True))
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 3
     assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 0
 
@@ -283,7 +304,7 @@ def test_seeded_runs_are_reproducible(bfm):
 
     (z1, c1), (z2, c2), (z3, _) = run(3), run(3), run(4)
     np.testing.assert_array_equal(z1, z2)
-    assert all(torch.equal(a, b) for a, b in zip(c1, c2))
+    assert all(torch.equal(a, b) for a, b in zip(c1, c2, strict=True))
     assert not np.array_equal(z1, z3)
 
 
@@ -331,13 +352,17 @@ def test_clear_errors(bfm):
     with pytest.raises(ValueError, match="obs_dim is 5"):
         ReLA("BFMPolicy", ENV_ID, bfm=wrong)
     # Values as a YAML file or -params can give them: a float where an int goes, a truthy string for False.
-    for bad, message in (({"gradient_steps": 1.5}, "ReLA: gradient_steps must be an int, got 1.5"),
-                         ({"warm_start_steps": "100"}, "ReLA: warm_start_steps must be an int, got '100'"),
-                         ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool")):
+    for bad, message in (
+        ({"gradient_steps": 1.5}, "ReLA: gradient_steps must be an int, got 1.5"),
+        ({"warm_start_steps": "100"}, "ReLA: warm_start_steps must be an int, got '100'"),
+        ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool"),
+    ):
         with pytest.raises(TypeError, match=message):
             ReLA("BFMPolicy", ENV_ID, bfm=bfm, **bad)
     # The reward inference names the domains (relabelling another domain's buffer would only fail on a shape).
-    with pytest.raises(ValueError, match="the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
+    with pytest.raises(
+        ValueError, match="the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"
+    ):
         ReLA("BFMPolicy", "sb3_latent/walker-walk-v0", bfm="pointmass_maze_fb")
 
 
@@ -391,7 +416,9 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
     np.testing.assert_allclose(buffer.base_values[:size, 0], expected.numpy(), rtol=1e-5, atol=1e-6)
     data = buffer.sample(16)
     with torch.no_grad():
-        torch.testing.assert_close(data.base_values, model.policy.base_q(data.observations, data.actions), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(
+            data.base_values, model.policy.base_q(data.observations, data.actions), rtol=1e-5, atol=1e-6
+        )
         # The stored state-only parts of s' finish into pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r.
         next_actions = model.actor(data.next_observations)
         torch.testing.assert_close(model.actor.forward_from_observation_part(data.next_state_parts["actor"]), next_actions)
@@ -418,7 +445,7 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
 
     (z_cached, critic_cached), (z_plain, critic_plain) = run(None), run(ReplayBuffer)
     np.testing.assert_allclose(z_cached, z_plain, rtol=1e-4, atol=1e-5)
-    for a, b in zip(critic_cached, critic_plain):
+    for a, b in zip(critic_cached, critic_plain, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     assert not np.allclose(z_cached, ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).z_r, atol=1e-4)  # z moved: the check has teeth
 
@@ -497,7 +524,9 @@ def test_replay_buffer_files_round_trip_without_pickle(bfm, tmp_path, steps):
     other = ReLA("BFMPolicy", ENV_ID, bfm=bfm, buffer_size=256, **FAST)
     other.load_replay_buffer(tmp_path / "buffer")
     saved, loaded = model.replay_buffer, other.replay_buffer
-    assert type(loaded) is type(saved) and (loaded.pos, loaded.full) == (saved.pos, saved.full) and loaded.full == (steps > 256)
+    assert (
+        type(loaded) is type(saved) and (loaded.pos, loaded.full) == (saved.pos, saved.full) and loaded.full == (steps > 256)
+    )
     for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(saved, name))
     np.random.seed(0)
@@ -535,8 +564,16 @@ def test_replay_buffer_files_with_two_envs_memory_optimised_and_exact_paths(bfm,
     with pytest.raises(ValueError, match="2 envs, but this model steps 1"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).load_replay_buffer(tmp_path / "rb_100_steps.pkl")
 
-    lean = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, optimize_memory_usage=True,
-                replay_buffer_kwargs={"handle_timeout_termination": False}, **FAST)
+    lean = ReLA(
+        "BFMPolicy",
+        ENV_ID,
+        bfm=bfm,
+        replay_buffer_class=ReplayBuffer,
+        buffer_size=64,
+        optimize_memory_usage=True,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+        **FAST,
+    )
     lean.learn(40)
     lean.save_replay_buffer(tmp_path / "lean")
     lean_copy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, **FAST)

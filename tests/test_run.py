@@ -30,7 +30,7 @@ def test_runs_on_the_shipped_model(algo_name, shipped_algos):
     model.learn(steps)
     assert model.num_timesteps == steps
     assert model._n_updates == updates
-    assert any(not torch.equal(a, b) for a, b in zip(before, adapted(model))), "nothing was adapted"
+    assert any(not torch.equal(a, b) for a, b in zip(before, adapted(model), strict=True)), "nothing was adapted"
     # LoLA and TD3-z reach the BFM through their latent env, the others hold it.
     bfm = model.bfm if hasattr(model, "bfm") else model.get_env().get_attr("unwrapped")[0].bfm
     assert all(torch.equal(bfm.state_dict()[k], v) for k, v in shipped.items()), "the BFM changed"

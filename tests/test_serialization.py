@@ -87,7 +87,9 @@ def test_a_pickled_entry_is_refused_not_run(latent_env, tmp_path):
     model.save(tmp_path / "ours.zip")
     marker = tmp_path / "ran"
     payload = base64.b64encode(cloudpickle.dumps(_Payload(str(marker)))).decode()
-    with_data_entry(tmp_path / "ours.zip", tmp_path / "tampered.zip", "n_trajectories", {":type:": "<class 'int'>", PICKLED: payload})
+    with_data_entry(
+        tmp_path / "ours.zip", tmp_path / "tampered.zip", "n_trajectories", {":type:": "<class 'int'>", PICKLED: payload}
+    )
     with pytest.raises(ValueError, match="n_trajectories"):
         LoLA.load(tmp_path / "tampered.zip", env=latent_env)
     assert not marker.exists()
@@ -140,7 +142,9 @@ def test_a_class_lookup_never_runs_a_module_hook(monkeypatch):
 
 def test_numpy_scalars_dotted_names_and_empty_arrays(latent_env, tmp_path):
     model = LoLA("BFMPolicy", latent_env, seed=0, **TINY)
-    model.ep_success_buffer = collections.deque([np.float32(1.0), np.bool_(False)], maxlen=100)  # as SB3 stores info["is_success"]
+    model.ep_success_buffer = collections.deque(
+        [np.float32(1.0), np.bool_(False)], maxlen=100
+    )  # as SB3 stores info["is_success"]
     model.save(tmp_path / "lola.v1.zip")
     loaded = LoLA.load(tmp_path / "lola.v1", env=latent_env)  # "name" means "name.zip", dots and all
     assert list(loaded.ep_success_buffer) == [1.0, False] and isinstance(loaded.ep_success_buffer[0], np.float32)

@@ -85,7 +85,8 @@ def test_no_trial_and_no_yaml_entry_leaves_the_budget_without_updates():
         entries = yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{algo}.yml").read_text())
         for env_id, entry in entries.items():
             warm_start = entry.get("warm_start_steps", entry.get("learning_starts", _warm_start_default(cls)))
-            assert warm_start < entry["n_timesteps"], f"{algo}.yml, {env_id}: warm start {warm_start} >= budget {entry['n_timesteps']}"
+            budget = entry["n_timesteps"]
+            assert warm_start < budget, f"{algo}.yml, {env_id}: warm start {warm_start} >= budget {budget}"
             for key in ("warm_start_steps", "learning_starts"):
                 if key in trial.choices:
                     assert max(trial.choices[key]) < entry["n_timesteps"], f"{algo}'s sampler: {key} {trial.choices[key]}"

@@ -6,4 +6,12 @@ The repository README's section "Paper Table 5 → code" maps every row of Table
 from sb3_latent.baselines.policies import ZeroShotTD3Policy
 from sb3_latent.baselines.td3 import PAPER_WARM_START_STEPS, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
 
-__all__ = ["PAPER_WARM_START_STEPS", "ReLAa", "TD3Init", "TD3WarmStart", "TD3WarmStartResidual", "ZeroShotTD3Policy", "make_td3_z"]
+__all__ = [
+    "PAPER_WARM_START_STEPS",
+    "ReLAa",
+    "TD3Init",
+    "TD3WarmStart",
+    "TD3WarmStartResidual",
+    "ZeroShotTD3Policy",
+    "make_td3_z",
+]

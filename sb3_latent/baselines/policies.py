@@ -40,13 +40,15 @@ class ZeroShotTD3Policy(TD3Policy):
         **kwargs: Any,
     ) -> None:
         self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim = z_dim, actor_hidden_dim, actor_embedding_dim
-        super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs)
+        super().__init__(
+            observation_space, action_space, lr_schedule, net_arch=net_arch or list(SCRATCH_CRITIC_ARCH), **kwargs
+        )
         self.register_buffer("z_r", th.zeros(z_dim))
 
     def make_actor(self, features_extractor: Any = None) -> BFMActor:
-        return BFMActor(self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim).to(
-            self.device
-        )
+        return BFMActor(
+            self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim
+        ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -41,7 +41,8 @@ class TD3Init(BFMAdaptationMixin, TD3):
 
     :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.baselines.policies.ZeroShotTD3Policy`).
     :param env: task env / id / VecEnv, or a BFMLatentEnv / latent id (its task env is used).
-    :param bfm: the frozen BFM (model, checkpoint folder, shipped model's name, or None for the latent env's or the default shipped one).
+    :param bfm: the frozen BFM (model, checkpoint folder, shipped model's name, or None for the
+        latent env's or the default shipped one).
     :param warm_start_steps: steps collected by the frozen initial policy before any update
         (WSRL); replaces SB3's uniform-random ``learning_starts``.
     :param z_init: ``"zero_shot"`` (I: z = z_r) or ``"random"`` (the BFM actor at a random latent).
@@ -69,10 +70,14 @@ class TD3Init(BFMAdaptationMixin, TD3):
         **kwargs: Any,
     ):
         if "learning_starts" in kwargs:
-            raise TypeError("learning_starts is replaced by warm_start_steps (collected by the zero-shot policy, not uniformly)")
+            raise TypeError(
+                "learning_starts is replaced by warm_start_steps (collected by the zero-shot policy, not uniformly)"
+            )
         warm_start_steps = self.default_warm_start_steps if warm_start_steps is None else warm_start_steps
         # The TD3 arguments a YAML file or -params most often sets (SB3 checks none of their types).
-        ints = {name: kwargs[name] for name in ("buffer_size", "batch_size", "gradient_steps", "policy_delay") if name in kwargs}
+        ints = {
+            name: kwargs[name] for name in ("buffer_size", "batch_size", "gradient_steps", "policy_delay") if name in kwargs
+        }
         check_argument_types(type(self).__name__, ints=ints)
         env, _, latent = split_env(env)
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
@@ -119,11 +124,19 @@ class TD3WarmStartResidual(ReLAa):
     """TD3-warm-start (I, R): ReLA-a (actor weights + residual critic) with a 5000-step warm start
     by default. The targets use the current actor (ReLA's Algorithm 1), not a target actor."""
 
-    def __init__(self, policy: str | type[BasePolicy], env: GymEnv | str | None, warm_start_steps: int = PAPER_WARM_START_STEPS, **kwargs: Any):
+    def __init__(
+        self,
+        policy: str | type[BasePolicy],
+        env: GymEnv | str | None,
+        warm_start_steps: int = PAPER_WARM_START_STEPS,
+        **kwargs: Any,
+    ):
         super().__init__(policy, env, warm_start_steps=warm_start_steps, **kwargs)
 
 
-def make_td3_z(env: GymEnv | str, learning_rate: float = 1e-4, policy_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> TD3:
+def make_td3_z(
+    env: GymEnv | str, learning_rate: float = 1e-4, policy_kwargs: dict[str, Any] | None = None, **kwargs: Any
+) -> TD3:
     """TD3-z: plain SB3 TD3 searching the latent space through the latent env (paper Section 4.3).
 
     Actor and critic are SB3 MLPs from scratch (2x1024, paper appendix), i.e. no zero-shot
@@ -138,4 +151,10 @@ def make_td3_z(env: GymEnv | str, learning_rate: float = 1e-4, policy_kwargs: di
     """
     if isinstance(env, str) and not env.endswith("-latent-v0"):
         raise ValueError(f"TD3-z runs on a latent env: expected an id 'sb3_latent/<domain>-<task>-latent-v0', got {env!r}")
-    return TD3("MlpPolicy", env, learning_rate=learning_rate, policy_kwargs={"net_arch": list(SCRATCH_CRITIC_ARCH), **(policy_kwargs or {})}, **kwargs)
+    return TD3(
+        "MlpPolicy",
+        env,
+        learning_rate=learning_rate,
+        policy_kwargs={"net_arch": list(SCRATCH_CRITIC_ARCH), **(policy_kwargs or {})},
+        **kwargs,
+    )

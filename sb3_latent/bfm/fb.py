@@ -106,7 +106,14 @@ class FBModel(TwoTowerBFM):
     kind = "fb"
     config_class = FBConfig
 
-    def __init__(self, obs_dim: int, action_dim: int, config: FBConfig | None = None, domain: str | None = None, preset: str | None = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        config: FBConfig | None = None,
+        domain: str | None = None,
+        preset: str | None = None,
+    ):
         config = config or FBConfig()
         super().__init__(obs_dim, action_dim, config, domain=domain, preset=preset)
         self.forward_net = ForwardNetwork(obs_dim, action_dim, config.z_dim, config.hidden_dim, config.embedding_dim)
@@ -194,7 +201,7 @@ def orthonormality_loss(backward: torch.Tensor) -> torch.Tensor:
 
 
 class FBTrainer(BaseTrainer):
-    """Losses and optimisers of FB (README.md, "The BFMs").
+    """Losses and optimisers of FB.
 
     One :meth:`update` is the FB step (TD loss on the off-diagonal of F^T B plus the diagonal
     term, and B's orthonormality loss) followed by the TD3-style actor step that maximises
@@ -246,7 +253,12 @@ class FBTrainer(BaseTrainer):
         }
 
     def _fb_losses_eager(
-        self, batch: TransitionBatch, z_prior: torch.Tensor, goal_rows: torch.Tensor, use_goal: torch.Tensor, target_noise: torch.Tensor
+        self,
+        batch: TransitionBatch,
+        z_prior: torch.Tensor,
+        goal_rows: torch.Tensor,
+        use_goal: torch.Tensor,
+        target_noise: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
         model, config = self.model, self.model.config
         backward = model.backward_net(batch.next_obs)  # [n, d], reused for the goal latents

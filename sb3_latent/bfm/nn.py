@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 
 def project_to_sphere(x: torch.Tensor) -> torch.Tensor:
-    """Map vectors onto the sphere of radius sqrt(d) (the BFM latent space, README.md, "Two vectors")."""
+    """Map vectors onto the sphere of radius sqrt(d) (the BFM latent space)."""
     return math.sqrt(x.shape[-1]) * F.normalize(x, dim=-1)
 
 
@@ -69,7 +69,8 @@ class EnsembleLayerNorm(nn.Module):
         # memory traffic than normalising all members at once and then scaling and shifting in
         # two more passes (measured faster, forward and backward, at the cpu presets' sizes).
         features = x.shape[-1:]
-        return torch.stack([F.layer_norm(member, features, weight[0], bias[0]) for member, weight, bias in zip(x, self.weight, self.bias)])
+        members = zip(x, self.weight, self.bias, strict=True)
+        return torch.stack([F.layer_norm(member, features, weight[0], bias[0]) for member, weight, bias in members])
 
 
 def _input_block(n: int | None, in_dim: int, hidden_dim: int, out_dim: int) -> nn.Sequential:

@@ -19,7 +19,11 @@ def pretrained_path(name: str) -> Path:
     """Folder of a shipped model; raises with the list of shipped names if unknown."""
     path = PRETRAINED_DIR / name
     if not (path / "config.json").is_file():
-        shipped = sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / "config.json").is_file()) if PRETRAINED_DIR.is_dir() else []
+        shipped = (
+            sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / "config.json").is_file())
+            if PRETRAINED_DIR.is_dir()
+            else []
+        )
         raise ValueError(f"no shipped model {name!r} in {PRETRAINED_DIR}; shipped: {shipped}")
     return path
 
@@ -42,7 +46,9 @@ def bfm_folder(source: str | os.PathLike) -> Path:
 def default_pretrained_name(domain: str) -> str:
     """Name of the shipped model used by default for ``domain``'s tasks."""
     if domain not in DEFAULT_PRETRAINED:
-        raise ValueError(f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead")
+        raise ValueError(
+            f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead"
+        )
     return DEFAULT_PRETRAINED[domain]
 
 
@@ -74,6 +80,8 @@ def export_model(checkpoint: str | Path, out: str | Path) -> Path:
     """Copy a training checkpoint as a frozen model: the validated model and its inference
     buffer, without the trainer's state (targets, optimisers) that only resuming needs."""
     if Path(out).resolve() == Path(checkpoint).resolve():
-        raise ValueError(f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder")
+        raise ValueError(
+            f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder"
+        )
     load_bfm(checkpoint).save(out)
     return Path(out)

@@ -88,7 +88,14 @@ class SFModel(TwoTowerBFM):
     #: Project phi onto the sqrt(d) sphere (PSM's l2 normalisation) or keep it free (HILP).
     normalize_features: ClassVar[bool]
 
-    def __init__(self, obs_dim: int, action_dim: int, config: SFConfig | None = None, domain: str | None = None, preset: str | None = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        config: SFConfig | None = None,
+        domain: str | None = None,
+        preset: str | None = None,
+    ):
         config = config or self.config_class()
         super().__init__(obs_dim, action_dim, config, domain=domain, preset=preset)
         self.feature_net = FeatureNetwork(
@@ -115,7 +122,7 @@ class SFModel(TwoTowerBFM):
 
 
 class SFTrainer(BaseTrainer):
-    """Feature learning, successor features and the TD3 actor (README.md, "The BFMs").
+    """Feature learning, successor features and the TD3 actor.
 
     One :meth:`update` is, depending on the phase (``feature_steps``, ``joint_features``), a
     step of the subclass's :meth:`feature_losses` and/or the successor-feature step: the
@@ -181,7 +188,11 @@ class SFTrainer(BaseTrainer):
         return {"target_sf": self.target_sf, "target_features": self.target_features}
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"feature_optimizer": self.feature_optimizer, "sf_optimizer": self.sf_optimizer, "actor_optimizer": self.actor_optimizer}
+        return {
+            "feature_optimizer": self.feature_optimizer,
+            "sf_optimizer": self.sf_optimizer,
+            "actor_optimizer": self.actor_optimizer,
+        }
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         config = self.model.config
@@ -210,7 +221,12 @@ class SFTrainer(BaseTrainer):
         }
 
     def _sf_loss_eager(
-        self, batch: TransitionBatch, z_prior: torch.Tensor, goal_rows: torch.Tensor, use_goal: torch.Tensor, target_noise: torch.Tensor
+        self,
+        batch: TransitionBatch,
+        z_prior: torch.Tensor,
+        goal_rows: torch.Tensor,
+        use_goal: torch.Tensor,
+        target_noise: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         model, config = self.model, self.model.config
         with torch.no_grad():

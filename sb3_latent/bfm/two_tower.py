@@ -32,7 +32,9 @@ class TwoTowerBFM(BaseBFM):
         action = self.actor(*self._obs_and_z(obs, z))
         if deterministic:
             return action
-        noise = (torch.randn_like(action) * self.config.actor_noise).clamp(-self.config.actor_noise_clip, self.config.actor_noise_clip)
+        noise = (torch.randn_like(action) * self.config.actor_noise).clamp(
+            -self.config.actor_noise_clip, self.config.actor_noise_clip
+        )
         return (action + noise).clamp(-1.0, 1.0)
 
     def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:

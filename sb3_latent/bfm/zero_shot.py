@@ -69,7 +69,10 @@ def evaluate_latents(
     """
     z = torch.as_tensor(z, dtype=torch.float32)
     if z.shape not in ((bfm.z_dim,), (n_episodes, bfm.z_dim)):
-        raise ValueError(f"z has shape {tuple(z.shape)}, expected [{bfm.z_dim}] or [{n_episodes}, {bfm.z_dim}] (z_dim {bfm.z_dim}, n_episodes {n_episodes})")
+        raise ValueError(
+            f"z has shape {tuple(z.shape)}, expected [{bfm.z_dim}] or [{n_episodes}, {bfm.z_dim}] "
+            f"(z_dim {bfm.z_dim}, n_episodes {n_episodes})"
+        )
     if env_id.endswith("-latent-v0"):
         raise ValueError(f"{env_id} is a latent env: pi_z runs on its task env, {env_id.replace('-latent-v0', '-v0')}")
     envs = gym.make_vec(env_id, num_envs=n_episodes, **(env_kwargs or {}))

@@ -103,7 +103,9 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
     warm_start_steps: int
     policy: Any
 
-    def _prepare(self, env: GymEnv | str | None, bfm: BFMArg, latent: BFMLatentEnv | None, z_init: str, warm_start_steps: int) -> None:
+    def _prepare(
+        self, env: GymEnv | str | None, bfm: BFMArg, latent: BFMLatentEnv | None, z_init: str, warm_start_steps: int
+    ) -> None:
         """Set the BFM-side attributes before SB3's constructor; for a new model (``env`` given)
         resolve the BFM now and compute z_r, w_r from the task reward."""
         if z_init not in Z_INITS:
@@ -113,7 +115,11 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
             raise ValueError(f"warm_start_steps={warm_start_steps}: expected >= 0")
         if latent is not None and bfm is not None and bfm is not latent.bfm:
             raise ValueError("env is a BFMLatentEnv with its own BFM: do not pass another `bfm`")
-        self.bfm, self.bfm_source, self.bfm_fingerprint = bfm if bfm is not None else (latent.bfm if latent else None), None, None
+        self.bfm, self.bfm_source, self.bfm_fingerprint = (
+            bfm if bfm is not None else (latent.bfm if latent else None),
+            None,
+            None,
+        )
         if latent is not None:
             self.bfm_source = latent.bfm_path
         self.z_init, self.warm_start_steps = z_init, warm_start_steps
@@ -142,7 +148,9 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
             try:
                 bfm, self.bfm_source = resolve_bfm(self.bfm_source)
             except CheckpointError as error:
-                raise CheckpointError(f"{error}. This model was adapted on that BFM: pass it as load(..., bfm=<model or folder>)") from error
+                raise CheckpointError(
+                    f"{error}. This model was adapted on that BFM: pass it as load(..., bfm=<model or folder>)"
+                ) from error
         elif bfm is None and domain is None:
             raise ValueError(
                 f"{type(self).__name__} was saved with a BFM built in memory (no checkpoint path recorded): "
@@ -174,7 +182,9 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
     def _attach_policy(self, bfm: BaseBFM) -> None:
         """Give a policy being loaded its frozen BFM (its weights come from the saved state_dict)."""
 
-    def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Warm start (WSRL): before ``learning_starts`` (= ``warm_start_steps``) SB3 would draw
         uniform random actions; here the steps are always taken by the policy plus the
         exploration noise. No gradient step happens before ``learning_starts``, so during the
@@ -233,4 +243,12 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
             task_env = gym.make(task_env)
         if latent_bfm is not None:
             kwargs.setdefault("bfm", latent_bfm)
-        return super().load(path, env=task_env, device=device, custom_objects=custom_objects, print_system_info=print_system_info, force_reset=force_reset, **kwargs)  # type: ignore[misc]
+        return super().load(
+            path,
+            env=task_env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )  # type: ignore[misc]

@@ -52,7 +52,12 @@ class BFMActor(BasePolicy):
     """
 
     def __init__(
-        self, observation_space: spaces.Space, action_space: spaces.Box, z_dim: int, hidden_dim: int | None, embedding_dim: int | None
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        z_dim: int,
+        hidden_dim: int | None,
+        embedding_dim: int | None,
     ) -> None:
         if hidden_dim is None or embedding_dim is None:
             raise ValueError(

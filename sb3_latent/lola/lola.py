@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -87,6 +89,51 @@ class VisitedStates:
         return self.states[np.random.randint(self.size, size=n)]
 
 
+class _DeterministicPolicy(th.nn.Module):
+    """``bfm.act(obs, z, deterministic=True)`` as a module, so that tracing records the BFM's
+    weights as parameters (shared, not copied) even when they require grad."""
+
+    def __init__(self, bfm: BaseBFM) -> None:
+        super().__init__()
+        self.bfm = bfm
+
+    def forward(self, obs: th.Tensor, z: th.Tensor) -> th.Tensor:
+        return self.bfm.act(obs, z, deterministic=True)
+
+
+def batched_policy(bfm: BaseBFM, n: int) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
+    """The deterministic ``pi_z(s)`` of a batch of ``n`` (observations ``[n, obs_dim]``, latents
+    ``[n, d]``): ``bfm.act`` traced once for that shape, then frozen and passed through
+    ``torch.jit.optimize_for_inference``; ``bfm.act`` itself where a model cannot be traced.
+
+    At LoLA's batch sizes the eager call is dominated by per-op overhead, which tracing and
+    freezing (the weights become constants: the BFM is frozen during adaptation) remove
+    (measured: ``benchmarks/results/ab_compare/``). The outputs match ``bfm.act`` up to float
+    rounding (about 1e-6). The trace goes through a module holding the BFM, so a model whose
+    weights still require grad (one built in memory rather than loaded) is traced too.
+    """
+
+    def act(obs: th.Tensor, z: th.Tensor) -> th.Tensor:
+        return bfm.act(obs, z, deterministic=True)
+
+    example = (th.zeros(n, bfm.obs_dim, device=bfm.device), bfm.project_z(th.ones(n, bfm.z_dim, device=bfm.device)))
+    try:
+        with warnings.catch_warnings(), th.no_grad():
+            warnings.simplefilter("ignore", th.jit.TracerWarning)
+            # torch >= 2.10 marks jit.trace deprecated; it has no cheap replacement on CPU
+            # yet (torch.compile needs a compiler and seconds of warm-up, and was no faster here).
+            warnings.simplefilter("ignore", DeprecationWarning)
+            traced = th.jit.trace(_DeterministicPolicy(bfm), example, check_trace=False)
+    except RuntimeError:
+        return act
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return th.jit.optimize_for_inference(th.jit.freeze(traced.eval()))
+    except RuntimeError:
+        return traced
+
+
 @dataclass
 class _Task:
     """What LoLA takes from its latent env (never saved: rebuilt from the env)."""
@@ -95,6 +142,7 @@ class _Task:
     w_r: th.Tensor
     z_r: th.Tensor
     gamma: float
+    act: Callable[[th.Tensor, th.Tensor], th.Tensor]
     rollout_env: gym.vector.VectorEnv
     visited: VisitedStates
 
@@ -123,10 +171,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     :param policy: ``"BFMPolicy"`` (:class:`LatentGaussianPolicy`) or a subclass of it.
     :param env: a :class:`~sb3_latent.latent_env.BFMLatentEnv`, its id, or a VecEnv of such envs
         (only the first is read: LoLA steps its own batch of task envs).
-    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule. The
-        defaults of ``learning_rate``, ``lookahead_horizon`` and ``reset_prob`` won a sweep over
-        the 7 pointmass tasks on the shipped FB (``benchmarks/lola_sweep.sh``,
-        ``benchmarks/results/lola_sweep/``).
+    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule.
     :param n_trajectories: trajectories per update, m * k (paper: 10).
     :param n_latents_per_state: latents k rolled out from each start state (paper: 5).
     :param lookahead_horizon: rollout length n (paper sweep: 50, 100, 250).
@@ -168,7 +213,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         if env is None and _init_setup_model:
-            raise ValueError("LoLA needs a latent env (a BFMLatentEnv or an id such as 'sb3_latent/pointmass_maze-reach_top_left-latent-v0')")
+            raise ValueError(
+                "LoLA needs a latent env: a BFMLatentEnv or an id such as 'sb3_latent/pointmass_maze-reach_top_left-latent-v0'"
+            )
         super().__init__(
             policy,
             env,
@@ -233,7 +280,8 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         latent_env = env.get_attr("unwrapped", indices=0)[0]
         if not isinstance(latent_env, BFMLatentEnv):
             raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
-        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, latent_env.bfm_path or type(latent_env.bfm).__name__)
+        source = latent_env.bfm_path or type(latent_env.bfm).__name__
+        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, source)
         return latent_env
 
     def _setup_task(self, latent_env: BFMLatentEnv | None = None) -> None:
@@ -262,6 +310,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             w_r=th.as_tensor(latent_env.w_r, device=bfm.device),
             z_r=th.as_tensor(latent_env.z_r, device=self.device),
             gamma=bfm.config.discount if self.gamma is None else self.gamma,
+            act=batched_policy(bfm, self.n_trajectories),
             rollout_env=rollout_env,
             visited=VisitedStates(self.buffer_size, states.shape[1]),
         )
@@ -299,7 +348,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         return states
 
     @th.no_grad()
-    def collect_lookahead_returns(self, start_states: np.ndarray, latents: th.Tensor, callback: BaseCallback) -> th.Tensor | None:
+    def collect_lookahead_returns(
+        self, start_states: np.ndarray, latents: th.Tensor, callback: BaseCallback
+    ) -> th.Tensor | None:
         """Roll out pi_z of every latent from its start state for ``lookahead_horizon`` steps, in one batch.
 
         Adds the steps to ``num_timesteps``, calls the callback once per env step, and stores
@@ -320,7 +371,10 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         store_step = np.random.randint(1, self.lookahead_horizon + 1)
         device = bfm.device
         for step in range(1, self.lookahead_horizon + 1):
-            action = bfm.act(th.from_numpy(obs).to(device), z, deterministic=True).cpu().numpy()
+            # inference_mode rather than no_grad: no autograd version or view tracking on this
+            # small batched forward, the largest cost of a step.
+            with th.inference_mode():
+                action = task.act(th.from_numpy(obs).to(device), z).cpu().numpy()
             obs, reward, _, _, _ = task.rollout_env.step(action)
             returns += discount * reward
             discount *= task.gamma
@@ -418,7 +472,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         """
         if self._task is None:
             raise ValueError("this LoLA model has no env: pass one to LoLA.load(path, env=...) or call set_env()")
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         updates = 0
         while self.num_timesteps < total_timesteps:

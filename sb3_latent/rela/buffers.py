@@ -153,7 +153,8 @@ class BaseValueReplayBuffer(ReplayBuffer):
             base_values = self.to_torch(self.base_values[batch_inds, env_indices].reshape(-1, 1), copy=False)
         next_state_parts = None
         if self._next_state_parts_fn is not None:
-            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices], copy=False) for name, part in self.next_state_parts.items()}
+            parts = self.next_state_parts.items()
+            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices], copy=False) for name, part in parts}
         return BaseValueReplayBufferSamples(
             *(self.to_torch(array, copy=False) for array in data), base_values=base_values, next_state_parts=next_state_parts
         )

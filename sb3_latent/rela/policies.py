@@ -151,7 +151,9 @@ class ResidualLatentPolicy(BasePolicy):
         if self.adapt == "z":
             self.actor = LatentActor(self.observation_space, self.action_space, self.z_dim)
         else:
-            self.actor = BFMActor(self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim)
+            self.actor = BFMActor(
+                self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim
+            )
         self.critic = self._make_critic()
         self.critic_target = self._make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -159,7 +161,9 @@ class ResidualLatentPolicy(BasePolicy):
         # Gathered once: the Polyak step and the actor step's requires_grad switches run at every update.
         self.critic_parameters = list(self.critic.parameters())
         self.critic_soft_update = SoftUpdate((self.critic_target, self.critic))
-        self.actor.optimizer = self.optimizer_class(self.actor.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.actor.optimizer = self.optimizer_class(
+            self.actor.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def _make_critic(self) -> ContinuousCritic:
@@ -235,7 +239,11 @@ class ResidualLatentPolicy(BasePolicy):
             value = self.bfm.q_value(obs.float(), action, self.z_r, self.w_r)
         else:
             network = self.bfm.successor_network  # type: ignore[attr-defined]  (has_state_parts(bfm))
-            value = value_from_latent_part(network, successor_part.transpose(0, 1), obs.float(), action, self.w_r).mean(0).squeeze(-1)
+            value = (
+                value_from_latent_part(network, successor_part.transpose(0, 1), obs.float(), action, self.w_r)
+                .mean(0)
+                .squeeze(-1)
+            )
         return value.unsqueeze(-1)
 
     def next_state_parts(self, obs: th.Tensor) -> dict[str, th.Tensor]:
@@ -271,7 +279,9 @@ class ResidualLatentPolicy(BasePolicy):
                 base_values = self.base_q(obs, actions)
         return tuple(base_values + q for q in residuals)
 
-    def act_with_base_value(self, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+    def act_with_base_value(
+        self, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None = None
+    ) -> tuple[th.Tensor, th.Tensor | None]:
         """a = pi_z(s) and its base value psi(s, a, z_r)^T w_r (``None`` with ``residual_critic=False``),
         differentiable in z where gradients are enabled: what both the TD target and the actor
         objective evaluate at the batch's next states s'.

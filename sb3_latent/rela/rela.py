@@ -44,18 +44,20 @@ from sb3_latent.rela.state_parts import has_state_parts
 class ReLA(BFMAdaptationMixin, TD3):
     """Residual Latent Adaptation (paper Section 3.1, Algorithm 1).
 
-    Every env step, ``gradient_steps`` updates (UTD ratio = ``gradient_steps / train_freq``):
+    Every env step, ``gradient_steps`` updates (UTD ratio = ``gradient_steps / train_freq``),
+    each made of the policy's named equations (:class:`~sb3_latent.rela.policies.ResidualLatentPolicy`):
 
-    - critic: TD on Q(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a) (eq. (3), the psi term
-      frozen) towards y = r + gamma (psi(s', pi_z(s'), z_r)^T w_r + min_k Q'_res_k(s', pi_z(s') + eps)),
-      eps TD3's clipped target noise; psi(s, a, z_r)^T w_r comes cached from the replay buffer,
-      and so do the state-only parts of pi_z(s') and psi(s', ., z_r) (see
-      :mod:`sb3_latent.rela.buffers`);
+    - critic: TD on :meth:`~ResidualLatentPolicy.q_values`, Q_k(s, a) = psi(s, a, z_r)^T w_r + Q_res_k(s, a)
+      (eq. (3), the psi term frozen), towards :meth:`~ResidualLatentPolicy.td_target`,
+      y = r + gamma (psi(s', pi_z(s'), z_r)^T w_r + min_k Q'_res_k(s', pi_z(s') + eps));
     - every ``policy_delay`` updates, the actor step: gradient ascent on z only (eq. (4)) of
-      E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))], all BFM weights frozen, then z is
-      projected back onto the sqrt(d) sphere; Polyak update of the residual targets. The
-      expectation runs over the batch's next states s': pi_z(s') and psi(s', pi_z(s'), z_r)
-      are then computed once, for the target and the actor step together.
+      :meth:`~ResidualLatentPolicy.actor_objective`, E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))],
+      all BFM weights frozen, then z is projected back onto the sqrt(d) sphere; Polyak update
+      of the residual targets. The expectation runs over the batch's next states s': pi_z(s')
+      and psi(s', pi_z(s'), z_r) are computed once, for the target and the actor step together.
+
+    The replay buffer (:class:`~sb3_latent.rela.buffers.BaseValueReplayBuffer`) caches what the
+    frozen BFM gives of each transition; its samples pass it to those methods as arguments.
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``
@@ -78,8 +80,7 @@ class ReLA(BFMAdaptationMixin, TD3):
     :param critic_warmup_steps: after the warm start, this many updates train the critic
         alone while z stays at its initial value, so the residual critic learns the zero-shot
         policy's own errors before the first z step (a candidate remedy for ReLA's early drop,
-        which the paper leaves open; on the pointmass benchmark it did not remove the drop:
-        ``benchmarks/results/adaptation_cpu/adaptation.md``).
+        which the paper leaves open).
     :param trust_region_min_cos: if set, after every z step z is projected onto the cap of
         the sphere where its cosine similarity to z_r is at least this value (a trust region on
         z, the second remedy tried for the early drop). Why: the frozen base critic
