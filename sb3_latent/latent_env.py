@@ -18,7 +18,7 @@ import torch
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs import TASKS, DMCTaskEnv, env_id, parse_env_id
+from sb3_latent.envs import TASKS, DMCTaskEnv, env_id, parse_env_id, task_names
 
 
 def latent_env_id(domain: str, task: str) -> str:
@@ -27,11 +27,11 @@ def latent_env_id(domain: str, task: str) -> str:
 
 
 def register_latent_envs() -> None:
-    """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks:
-    :class:`BFMLatentEnv` on the shipped model of the domain by default, any other with
-    ``gym.make(id, bfm=path)``."""
-    for domain, tasks in TASKS.items():
-        for task in tasks:
+    """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks and
+    of the registered ones (:func:`~sb3_latent.envs.register_task`): :class:`BFMLatentEnv` on the
+    shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``."""
+    for domain in TASKS:
+        for task in task_names(domain):
             latent_id = latent_env_id(domain, task)
             if latent_id not in gym.registry:
                 # No step limit here: the wrapped task env truncates its episodes itself.
@@ -92,6 +92,8 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"action_noise must be a number >= 0, got {action_noise!r}")
         if not isinstance(task_env, (gym.Env, str)):
             raise TypeError(f"task_env must be a task env or its id, got {type(task_env).__name__}")
+        if isinstance(task_env, str) and task_env not in gym.registry:
+            parse_env_id(task_env)  # names the known tasks, and how a registered task reaches this process
         self.task_env = gym.make(task_env) if isinstance(task_env, str) else task_env
         self.task_id = _task_env_id(self.task_env)
         domain, _ = parse_env_id(self.task_id)
