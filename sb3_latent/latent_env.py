@@ -1,4 +1,4 @@
-"""The latent env: a task env whose action is the latent z of a frozen BFM (README.md, "Latent env").
+"""The latent env: a task env whose action is the latent z of a frozen BFM.
 
 One step of :class:`BFMLatentEnv` runs the BFM policy pi_z for one step of the task env, so
 any SB3 algorithm with a Box action space searches the latent space directly (TD3 on this env
@@ -15,15 +15,29 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, load_bfm
-from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, pretrained_path
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs import DMCTaskEnv, env_id, parse_env_id
+from sb3_latent.envs import DMCTaskEnv, domains_with_envs, env_id, parse_env_id, task_names
 
 
 def latent_env_id(domain: str, task: str) -> str:
     """The id of a task's latent env, e.g. ``sb3_latent/pointmass_maze-reach_top_left-latent-v0``."""
     return env_id(domain, task).removesuffix("-v0") + "-latent-v0"
+
+
+def register_latent_envs() -> None:
+    """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks, of
+    HumEnv's 54 when humenv is installed, and of the registered ones (:func:`~sb3_latent.envs.register_task`): :class:`BFMLatentEnv` on the
+    shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``."""
+    for domain in domains_with_envs():
+        for task in task_names(domain):
+            latent_id = latent_env_id(domain, task)
+            if latent_id not in gym.registry:
+                # No step limit here: the wrapped task env truncates its episodes itself.
+                gym.register(
+                    id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)}
+                )
 
 
 def _task_env_id(task_env: gym.Env) -> str:
@@ -56,7 +70,7 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
 
     At construction the task reward is relabelled over the BFM's inference buffer to give
     the reward weights ``w_r`` (regression scale, for value estimates ``psi^T w_r``) and the
-    zero-shot latent ``z_r = project(w_r)`` (README.md, "Two vectors").
+    zero-shot latent ``z_r = project(w_r)``.
 
     :param task_env: a task env, or its id (e.g. ``"sb3_latent/pointmass_maze-reach_top_left-v0"``).
     :param bfm: a BFM, the path of a checkpoint folder, the name of a shipped model (e.g.
@@ -83,15 +97,9 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         self.task_env = gym.make(task_env) if isinstance(task_env, str) else task_env
         self.task_id = _task_env_id(self.task_env)
         domain, _ = parse_env_id(self.task_id)
-        if bfm is None:
-            bfm = pretrained_path(default_pretrained_name(domain))
+        bfm, source = resolve_bfm(bfm, domain)
         #: The checkpoint folder the BFM was loaded from (``None`` for a BFM passed as an object).
-        self.bfm_path: str | None = None
-        if isinstance(bfm, (str, os.PathLike)):
-            self.bfm_path = str(bfm_folder(bfm).resolve())
-            bfm = load_bfm(self.bfm_path)
-        if not isinstance(bfm, BaseBFM):
-            raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
+        self.bfm_path: str | None = None if source is None else str(bfm_folder(source).resolve())
         self.bfm = bfm
         source = self.bfm_path or type(bfm).__name__
         bfm.check_domain(self.task_id, domain, source=source)
@@ -150,7 +158,10 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float32)
         if action.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {action.shape}, expected {self.action_space.shape}: a latent of the BFM's z_dim {self.bfm.z_dim}")
+            raise ValueError(
+                f"action has shape {action.shape}, expected {self.action_space.shape}: "
+                f"a latent of the BFM's z_dim {self.bfm.z_dim}"
+            )
         z = self.bfm.project_z(action)
         env_action = self.bfm.act(self._obs[None], z, deterministic=True)[0].cpu().numpy()
         if self.action_noise > 0:

@@ -5,16 +5,30 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.baselines import ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
-from test_rela import ENV_ID, FAST, bfm_state, make_bfm, noise, assert_same_state
 
+ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
+FAST = dict(batch_size=32, seed=0)
 SMALL_CRITIC = {"net_arch": [64, 64]}  # the paper's 2x1024 critic is the default; small keeps the test fast
 
 
 @pytest.fixture(scope="module")
-def bfm():
-    return make_bfm()
+def bfm(make_tiny_fb):
+    return make_tiny_fb()
+
+
+def noise(sigma: float = 0.2) -> NormalActionNoise:
+    return NormalActionNoise(np.zeros(2), sigma * np.ones(2))
+
+
+def bfm_state(bfm) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in bfm.state_dict().items()}
+
+
+def assert_same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
 
 
 def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bfm, tmp_path):
@@ -28,7 +42,7 @@ def test_td3_init_starts_as_the_zero_shot_policy_and_trains_all_actor_weights(bf
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(300)
     assert model._n_updates == 300
-    assert all(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    assert all(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
     assert_same_state(before, bfm.state_dict())
     assert "adaptation/cos_sim_zr" in model.logger.name_to_value
 
@@ -71,7 +85,7 @@ def test_rela_a_trains_actor_weights_with_the_residual_critic(bfm, tmp_path, cls
     actor_before = [p.clone() for p in model.actor.parameters()]
     model.learn(300)
     assert model._n_updates == 200
-    assert any(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(actor_before, model.actor.parameters(), strict=True))
     np.testing.assert_array_equal(model.z, model.z_r)  # the latent input stays z_r
     assert_same_state(before, bfm.state_dict())
     obs = np.stack([model.observation_space.sample() for _ in range(8)])

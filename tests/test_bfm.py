@@ -94,7 +94,9 @@ def test_save_load_round_trip(tmp_path):
     loaded = FBModel.load(tmp_path / "ckpt")
     obs, z = torch.rand(5, OBS_DIM), model.sample_z(5)
     assert torch.equal(loaded.act(obs, z), model.act(obs, z))
-    assert torch.equal(loaded.successor_features(obs, loaded.act(obs, z), z), model.successor_features(obs, model.act(obs, z), z))
+    assert torch.equal(
+        loaded.successor_features(obs, loaded.act(obs, z), z), model.successor_features(obs, model.act(obs, z), z)
+    )
     for name in InferenceBuffer.field_names():
         np.testing.assert_array_equal(getattr(loaded.inference_buffer, name), getattr(model.inference_buffer, name))
     config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
@@ -182,8 +184,12 @@ def test_missing_field_is_named(checkpoint, field):
 
 @pytest.mark.parametrize(
     "field, value, message",
-    [("obs_dim", "4", "field 'obs_dim' is '4', expected a positive int"), ("kind", ["fb"], "field 'kind' is \\['fb'\\], expected a str"),
-     ("z_dim", 0, "field 'z_dim' is 0, expected a positive int"), ("config.hidden_dim", "256", "field 'config.hidden_dim' is '256', expected a int")],
+    [
+        ("obs_dim", "4", "field 'obs_dim' is '4', expected a positive int"),
+        ("kind", ["fb"], "field 'kind' is \\['fb'\\], expected a str"),
+        ("z_dim", 0, "field 'z_dim' is 0, expected a positive int"),
+        ("config.hidden_dim", "256", "field 'config.hidden_dim' is '256', expected a int"),
+    ],
 )
 def test_wrongly_typed_field_is_named(checkpoint, field, value, message):
     config = json.loads((checkpoint / "config.json").read_text())
@@ -339,7 +345,9 @@ def test_project_to_cap_moves_only_latents_outside_the_cap():
     # On the great circle through the centre and z: the part orthogonal to the centre keeps its direction.
     orthogonal = projected.clone()
     orthogonal[0] = 0.0
-    np.testing.assert_allclose(orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6)
+    np.testing.assert_allclose(
+        orthogonal / orthogonal.norm(), outside * torch.tensor([0.0, 1, 1, 1, 1, 1]) / np.sqrt(2), atol=1e-6
+    )
 
 
 @pytest.mark.parametrize("pessimism", [0.0, 1.0])
@@ -353,27 +361,6 @@ def test_actor_pessimism_combines_the_twin_heads(pessimism):
     loss, q = trainer._actor_loss(obs, z)
     torch.testing.assert_close(q, expected.mean())
     torch.testing.assert_close(loss, -expected.mean())
-
-
-@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
-def test_state_only_parts_reproduce_act_and_q_value(kind):
-    """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
-    finishing them from those parts must give the full networks' outputs (Q through the value head)."""
-    from sb3_latent.bfm.train import MODELS
-
-    model_cls, _ = MODELS[kind]
-    torch.manual_seed(0)
-    model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class(z_dim=8, hidden_dim=32, embedding_dim=16)).eval()
-    obs = torch.as_tensor(random_transitions(64)[0])
-    action, z = torch.rand(64, ACTION_DIM) * 2 - 1, model.sample_z(1)[0]
-    with torch.no_grad():
-        for latent in (z, model.sample_z(64)):  # one latent for the batch, or one per row
-            torch.testing.assert_close(model.act_from_observation_part(model.act_observation_part(obs), latent), model.act(obs, latent))
-            w = torch.randn(8)
-            torch.testing.assert_close(
-                model.q_value_from_latent_part(model.successor_latent_part(obs, latent), obs, action, w),
-                (model.successor_features(obs, action, latent) * w).sum(-1),
-            )
 
 
 def test_ensemble_layer_norm_applies_each_members_affine_parameters():
@@ -392,7 +379,7 @@ def test_ensemble_layer_norm_applies_each_members_affine_parameters():
     torch.testing.assert_close(out, literal)
     upstream = torch.randn_like(out)
     grads = torch.autograd.grad(out, (x, norm.weight, norm.bias), upstream)
-    for grad, literal_grad in zip(grads, torch.autograd.grad(literal, (x, norm.weight, norm.bias), upstream)):
+    for grad, literal_grad in zip(grads, torch.autograd.grad(literal, (x, norm.weight, norm.bias), upstream), strict=True):
         torch.testing.assert_close(grad, literal_grad)
 
 
@@ -401,30 +388,29 @@ def test_q_value_takes_one_reward_vector_for_the_batch():
     obs = torch.as_tensor(random_transitions(4)[0])
     action = torch.zeros(4, ACTION_DIM)
     z = model.sample_z(1)[0]
-    with pytest.raises(ValueError, match=r"reward_weights has shape \(4, 8\): expected one vector of shape \(8,\)"):
+    with pytest.raises(ValueError, match=r"reward_weights.*\(4, 8\)"):
         model.q_value(obs, action, z, torch.zeros(4, 8))
 
 
 @pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
 def test_wrong_shapes_are_named(kind):
-    """Every interface method names the argument whose shape is wrong, instead of failing deep
-    inside a matmul (or, for act_from_observation_part, silently computing with the wrong z)."""
+    """Every interface method names the argument whose shape is wrong, instead of failing deep inside a matmul."""
     from sb3_latent.bfm.train import MODELS
 
     model_cls, _ = MODELS[kind]
     model = model_cls(OBS_DIM, ACTION_DIM, model_cls.config_class.preset("cpu", z_dim=8, hidden_dim=32))
     obs, action, z, w = torch.zeros(3, OBS_DIM), torch.zeros(3, ACTION_DIM), model.sample_z(1)[0], torch.zeros(8)
     cases = [
-        ("obs has shape \\(3, 5\\): expected \\[batch, 4\\]", lambda: model.act(torch.zeros(3, 5), z)),
-        ("obs has shape \\(4,\\)", lambda: model.features(torch.zeros(4))),
-        ("z has shape \\(9,\\): expected \\[8\\]", lambda: model.act(obs, torch.zeros(9))),
-        ("z has shape \\(2, 8\\): expected \\[8\\] .* or \\[3, 8\\]", lambda: model.successor_features(obs, action, torch.zeros(2, 8))),
-        ("action has shape \\(3, 3\\): expected \\[3, 2\\]", lambda: model.q_value(obs, torch.zeros(3, 3), z, w)),
-        ("reward has 7 entries for 3 observations", lambda: model.reward_weights(obs, torch.zeros(7))),
-        ("z has shape \\(9,\\)", lambda: model.act_from_observation_part(model.act_observation_part(obs), torch.zeros(9))),
+        (r"\bobs\b.*\(3, 5\)", lambda: model.act(torch.zeros(3, 5), z)),
+        (r"\bobs\b.*\(4,\)", lambda: model.features(torch.zeros(4))),
+        (r"\bz\b.*\(9,\)", lambda: model.act(obs, torch.zeros(9))),
+        (r"\bz\b.*\(2, 8\)", lambda: model.successor_features(obs, action, torch.zeros(2, 8))),
+        (r"\baction\b.*\(3, 3\)", lambda: model.q_value(obs, torch.zeros(3, 3), z, w)),
+        (r"\breward\b.*\b7\b", lambda: model.reward_weights(obs, torch.zeros(7))),
+        (r"\breward_weights\b.*\(3,\)", lambda: model.q_value(obs, action, z, torch.zeros(3))),
     ]
-    for message, call in cases:
-        with pytest.raises(ValueError, match=message):
+    for key, call in cases:  # the argument's name and its wrong shape
+        with pytest.raises(ValueError, match=key):
             call()
     assert model.act(obs, z).shape == (3, ACTION_DIM) and model.act(obs, z.expand(3, -1)).shape == (3, ACTION_DIM)
 
@@ -446,7 +432,9 @@ def test_fb_loss_assembly_matches_the_literal_formula(replay, target_pessimism):
     model, n = trainer.model, 16
     with torch.no_grad():
         backward = model.backward_net(batch.next_obs)
-        z = torch.where(noise["use_goal"], project_to_sphere(backward[noise["goal_rows"]]), project_to_sphere(noise["z_prior"]))
+        z = torch.where(
+            noise["use_goal"], project_to_sphere(backward[noise["goal_rows"]]), project_to_sphere(noise["z_prior"])
+        )
         smoothing = (noise["target_noise"] * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
         next_action = (model.actor(batch.next_obs, z) + smoothing).clamp(-1, 1)
         heads = trainer.target_forward(batch.next_obs, next_action, z) @ trainer.target_backward(batch.next_obs).T

@@ -10,41 +10,25 @@ import pytest
 import torch
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, task_reward_weights
-from sb3_latent.bfm import CheckpointError, bfm_fingerprint
+from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_fingerprint, task_reward_weights
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
+from sb3_latent.rela.state_parts import (
+    actor_from_observation_part,
+    actor_observation_part,
+    has_state_parts,
+    successor_latent_part,
+    value_from_latent_part,
+)
 
 ENV_ID = "sb3_latent/pointmass_maze-reach_top_left-v0"
-TINY = FBConfig(z_dim=8, hidden_dim=32, embedding_dim=16, backward_hidden_dim=32)
 FAST = dict(batch_size=32, seed=0)
 
 
-def rollout_buffer(n: int = 300, seed: int = 0) -> InferenceBuffer:
-    """An inference buffer from a short random-action pointmass rollout."""
-    env = gym.make(ENV_ID)
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    rows: dict[str, list] = {name: [] for name in InferenceBuffer.field_names()}
-    for _ in range(n):
-        action = rng.uniform(-1, 1, 2).astype(np.float32)
-        next_obs, _, terminated, truncated, _ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
-            rows[name].append(value)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    arrays = {name: np.asarray(v, dtype=np.float64 if name == "next_physics" else np.float32) for name, v in rows.items()}
-    return InferenceBuffer(**arrays)
-
-
-def make_bfm(seed: int = 0, config: FBConfig = TINY) -> FBModel:
-    torch.manual_seed(seed)
-    bfm = FBModel(4, 2, config, domain="pointmass_maze", preset="cpu")
-    bfm.set_inference_buffer(rollout_buffer(seed=seed))
-    return bfm
-
-
 @pytest.fixture(scope="module")
-def bfm() -> FBModel:
-    return make_bfm()
+def bfm(make_tiny_fb) -> FBModel:
+    return make_tiny_fb()
 
 
 def noise(sigma: float = 0.2) -> NormalActionNoise:
@@ -83,7 +67,7 @@ def test_learns_saves_and_loads(bfm, tmp_path, variant):
         assert key in model.logger.name_to_value
     if variant.get("adapt") != "actor":
         assert not np.allclose(model.z, start)
-        assert np.isclose(np.linalg.norm(model.z), np.sqrt(TINY.z_dim), atol=1e-5)  # back on the sphere
+        assert np.isclose(np.linalg.norm(model.z), np.sqrt(bfm.z_dim), atol=1e-5)  # back on the sphere
 
     obs = np.stack([model.observation_space.sample() for _ in range(16)])
     action, _ = model.predict(obs, deterministic=True)
@@ -113,11 +97,13 @@ def test_zero_shot_start_and_frozen_base_critic(bfm):
         residual = model.critic(obs, action)[0]
         model.policy.set_training_mode(False)
         predicted, _ = model.predict(obs.numpy(), deterministic=True)
-    np.testing.assert_allclose(predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6)  # float32 rounding of two matmul paths
+    np.testing.assert_allclose(
+        predicted, bfm.act(obs, model.policy.z_r).numpy(), rtol=1e-6, atol=1e-6
+    )  # float32 rounding of two matmul paths
     assert residual.shape == (16, 1)
 
 
-def test_zero_shot_vectors_use_the_rewards_the_env_gave():
+def test_zero_shot_vectors_use_the_rewards_the_env_gave(bfm):
     """w_r is the reward the env itself gave at each inference-buffer transition, regressed on
     the features (FB: mean of r B(s')); z_r is its projection. The rewards are recorded from the
     env while the buffer is made, not recomputed by the relabelling code under test."""
@@ -129,14 +115,16 @@ def test_zero_shot_vectors_use_the_rewards_the_env_gave():
     for _ in range(400):
         action = rng.uniform(-1, 1, 2).astype(np.float32)
         next_obs, reward, *_ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=True):
             rows[name].append(value)
         rewards.append(reward)
         obs = next_obs
     assert np.count_nonzero(rewards) > 10  # the start room's target: some reward to regress
     torch.manual_seed(0)
-    bfm = FBModel(4, 2, TINY, domain="pointmass_maze", preset="cpu")
-    bfm.set_inference_buffer(InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()}))
+    bfm = FBModel(4, 2, bfm.config, domain="pointmass_maze", preset="cpu")
+    bfm.set_inference_buffer(
+        InferenceBuffer(**{n: np.asarray(v, dtype=np.float64 if n == "next_physics" else np.float32) for n, v in rows.items()})
+    )
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST)
     with torch.no_grad():
         expected = bfm.reward_weights(np.asarray(rows["next_observation"], np.float32), np.asarray(rewards, np.float32))
@@ -151,8 +139,16 @@ def test_one_update_is_algorithm_1(bfm):
     first step along the gradient of E[psi(s', pi_z(s'), z_r)^T w_r + Q_res_1(s', pi_z(s'))]
     (ascent, under the critic just updated), then back onto the sphere."""
     lr = 1e-2
-    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=lr, warm_start_steps=64, target_policy_noise=0.0,
-                 action_noise=noise(), **FAST)
+    model = ReLA(
+        "BFMPolicy",
+        ENV_ID,
+        bfm=bfm,
+        learning_rate=lr,
+        warm_start_steps=64,
+        target_policy_noise=0.0,
+        action_noise=noise(),
+        **FAST,
+    )
     model.learn(64)  # the warm start: transitions, no update
     assert model._n_updates == 0
     data = model.replay_buffer.sample(32)
@@ -162,10 +158,13 @@ def test_one_update_is_algorithm_1(bfm):
     with torch.no_grad():
         next_actions = bfm.act(data.next_observations, z_old)
         next_q = torch.minimum(*model.critic_target(data.next_observations, next_actions)) + bfm.q_value(
-            data.next_observations, next_actions, z_r, w_r).unsqueeze(-1)
+            data.next_observations, next_actions, z_r, w_r
+        ).unsqueeze(-1)
         target = data.rewards + gamma * (1 - data.dones) * next_q
         base = bfm.q_value(data.observations, data.actions, z_r, w_r).unsqueeze(-1)
-        expected_loss = sum(torch.nn.functional.mse_loss(base + q, target) for q in model.critic(data.observations, data.actions))
+        expected_loss = sum(
+            torch.nn.functional.mse_loss(base + q, target) for q in model.critic(data.observations, data.actions)
+        )
 
     model.train(gradient_steps=1, batch_size=32)
     assert model._n_updates == 1
@@ -173,14 +172,20 @@ def test_one_update_is_algorithm_1(bfm):
 
     z = z_old.clone().requires_grad_(True)
     actions = bfm.act(data.next_observations, z)
-    objective = (model.critic.q1_forward(data.next_observations, actions).squeeze(-1) + bfm.q_value(data.next_observations, actions, z_r, w_r)).mean()
+    objective = (
+        model.critic.q1_forward(data.next_observations, actions).squeeze(-1)
+        + bfm.q_value(data.next_observations, actions, z_r, w_r)
+    ).mean()
     (gradient,) = torch.autograd.grad(objective, z)
     adam_first_step = lr * gradient / (gradient.abs() + 1e-8)  # m_hat = g, v_hat = g^2 at step 1
     expected_z = math.sqrt(bfm.z_dim) * torch.nn.functional.normalize(z_old + adam_first_step, dim=0)
     torch.testing.assert_close(model.policy.actor.z.detach(), expected_z, rtol=1e-5, atol=1e-6)
     with torch.no_grad():
         after = bfm.act(data.next_observations, model.policy.actor.z)
-        improved = (model.critic.q1_forward(data.next_observations, after).squeeze(-1) + bfm.q_value(data.next_observations, after, z_r, w_r)).mean()
+        improved = (
+            model.critic.q1_forward(data.next_observations, after).squeeze(-1)
+            + bfm.q_value(data.next_observations, after, z_r, w_r)
+        ).mean()
     assert improved > objective  # the step went up the critic, not down
 
 
@@ -189,15 +194,15 @@ def test_z_changes_only_through_the_actor_step(bfm):
     critic_before = [p.clone() for p in model.critic.parameters()]
     model.learn(100)
     np.testing.assert_array_equal(model.z, model.z_r)  # no actor step yet: z untouched
-    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
     model.policy_delay = 1
     model.learn(5, reset_num_timesteps=False)
     assert not np.array_equal(model.z, model.z_r)
 
 
 def test_training_mode_reaches_every_actor_and_critic_module(bfm):
-    """set_training_mode sets the flag of every module of the actor and the critic, as
-    nn.Module.train() would, for both adaptation modes; the critic targets stay in eval mode."""
+    """set_training_mode sets the flag of every module of the actor and the critic, for both
+    adaptation modes; the critic targets stay in eval mode (as SB3's TD3 policy)."""
     for adapt in ("z", "actor"):
         policy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, adapt=adapt, **FAST).policy
         modules = [*policy.actor.modules(), *policy.critic.modules()]
@@ -213,8 +218,8 @@ def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
     target_before = [p.clone() for p in model.critic_target.parameters()]
     model.learn(60)
     np.testing.assert_array_equal(model.z, model.z_r)  # z untouched during the critic warm-up
-    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters()))
-    assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
     model.learn(3, reset_num_timesteps=False)
     assert not np.array_equal(model.z, model.z_r)  # z steps start right after
     with pytest.raises(ValueError, match="critic_warmup_steps"):
@@ -274,7 +279,7 @@ def test_nonfinite_step_is_skipped(bfm):
     model.replay_buffer.next_observations[:size] = np.nan
     model.train(gradient_steps=4, batch_size=16)
     np.testing.assert_array_equal(model.z, z)
-    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters(), strict=True))
     assert np.isfinite(model.z).all()
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 4
     assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 4
@@ -286,7 +291,7 @@ def test_nan_in_rewards_only_skips_the_critic(bfm):
     critic = [p.clone() for p in model.critic.parameters()]
     model.replay_buffer.rewards[: model.replay_buffer.size()] = np.inf
     model.train(gradient_steps=3, batch_size=16)
-    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters(), strict=True))
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 3
     assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 0
 
@@ -299,12 +304,12 @@ def test_seeded_runs_are_reproducible(bfm):
 
     (z1, c1), (z2, c2), (z3, _) = run(3), run(3), run(4)
     np.testing.assert_array_equal(z1, z2)
-    assert all(torch.equal(a, b) for a, b in zip(c1, c2))
+    assert all(torch.equal(a, b) for a, b in zip(c1, c2, strict=True))
     assert not np.array_equal(z1, z3)
 
 
-def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path):
-    bfm = make_bfm()
+def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path, make_tiny_fb):
+    bfm = make_tiny_fb()
     bfm.save(tmp_path / "bfm")
     model = ReLA("BFMPolicy", ENV_ID, bfm=str(tmp_path / "bfm"), action_noise=noise(), **FAST)
     model.learn(30)
@@ -314,12 +319,12 @@ def test_load_from_checkpoint_path_and_wrong_bfm(tmp_path):
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert loaded.bfm_fingerprint == bfm_fingerprint(loaded.bfm)
     with pytest.raises(ValueError, match="not the one this model was adapted on"):
-        ReLA.load(tmp_path / "rela.zip", bfm=make_bfm(seed=1))
+        ReLA.load(tmp_path / "rela.zip", bfm=make_tiny_fb(seed=1))
 
 
-def test_load_from_another_working_directory(tmp_path, monkeypatch):
+def test_load_from_another_working_directory(tmp_path, monkeypatch, make_tiny_fb):
     """A BFM given by a relative path is recorded by its absolute one: load() works from elsewhere."""
-    make_bfm().save(tmp_path / "runs" / "fb")
+    make_tiny_fb().save(tmp_path / "runs" / "fb")
     monkeypatch.chdir(tmp_path)
     model = ReLA("BFMPolicy", ENV_ID, bfm="runs/fb", **FAST)
     model.save(tmp_path / "rela.zip")
@@ -342,26 +347,30 @@ def test_clear_errors(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_init="zero")
     with pytest.raises(ValueError, match="adapt"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, adapt="weights")
-    wrong = FBModel(5, 2, TINY)
+    wrong = FBModel(5, 2, bfm.config)
     wrong.set_inference_buffer(InferenceBuffer(*(np.zeros((4, d), np.float32) for d in (5, 2, 5)), np.zeros((4, 4))))
     with pytest.raises(ValueError, match="obs_dim is 5"):
         ReLA("BFMPolicy", ENV_ID, bfm=wrong)
     # Values as a YAML file or -params can give them: a float where an int goes, a truthy string for False.
-    for bad, message in (({"gradient_steps": 1.5}, "ReLA: gradient_steps must be an int, got 1.5"),
-                         ({"warm_start_steps": "100"}, "ReLA: warm_start_steps must be an int, got '100'"),
-                         ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool")):
+    for bad, message in (
+        ({"gradient_steps": 1.5}, "ReLA: gradient_steps must be an int, got 1.5"),
+        ({"warm_start_steps": "100"}, "ReLA: warm_start_steps must be an int, got '100'"),
+        ({"residual_critic": "false"}, "ReLA: residual_critic must be a bool"),
+    ):
         with pytest.raises(TypeError, match=message):
             ReLA("BFMPolicy", ENV_ID, bfm=bfm, **bad)
     # The reward inference names the domains (relabelling another domain's buffer would only fail on a shape).
-    with pytest.raises(ValueError, match="the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"):
+    with pytest.raises(
+        ValueError, match="the BFM was trained on domain 'pointmass_maze', but the task env sb3_latent/walker-walk-v0"
+    ):
         ReLA("BFMPolicy", "sb3_latent/walker-walk-v0", bfm="pointmass_maze_fb")
 
 
 def test_gamma_defaults_to_the_bfm_discount(bfm):
-    assert ReLA("BFMPolicy", ENV_ID, bfm=bfm).gamma == TINY.discount
+    assert ReLA("BFMPolicy", ENV_ID, bfm=bfm).gamma == bfm.config.discount
 
 
-def test_accepts_a_latent_env(bfm, tmp_path):
+def test_accepts_a_latent_env(bfm, tmp_path, make_tiny_fb):
     from sb3_latent.latent_env import BFMLatentEnv
 
     latent = BFMLatentEnv(ENV_ID, bfm=bfm)
@@ -375,7 +384,7 @@ def test_accepts_a_latent_env(bfm, tmp_path):
     loaded = ReLA.load(tmp_path / "rela.zip", env=latent)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     with pytest.raises(ValueError, match="its own BFM"):
-        ReLA("BFMPolicy", latent, bfm=make_bfm(seed=1))
+        ReLA("BFMPolicy", latent, bfm=make_tiny_fb(seed=1))
 
 
 def test_callbacks_and_vec_env(bfm):
@@ -407,7 +416,9 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
     np.testing.assert_allclose(buffer.base_values[:size, 0], expected.numpy(), rtol=1e-5, atol=1e-6)
     data = buffer.sample(16)
     with torch.no_grad():
-        torch.testing.assert_close(data.base_values, model.policy.base_q(data.observations, data.actions), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(
+            data.base_values, model.policy.base_q(data.observations, data.actions), rtol=1e-5, atol=1e-6
+        )
         # The stored state-only parts of s' finish into pi_z(s') and psi(s', pi_z(s'), z_r)^T w_r.
         next_actions = model.actor(data.next_observations)
         torch.testing.assert_close(model.actor.forward_from_observation_part(data.next_state_parts["actor"]), next_actions)
@@ -434,7 +445,7 @@ def test_replay_buffer_caches_the_frozen_base_value(bfm, tmp_path):
 
     (z_cached, critic_cached), (z_plain, critic_plain) = run(None), run(ReplayBuffer)
     np.testing.assert_allclose(z_cached, z_plain, rtol=1e-4, atol=1e-5)
-    for a, b in zip(critic_cached, critic_plain):
+    for a, b in zip(critic_cached, critic_plain, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     assert not np.allclose(z_cached, ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).z_r, atol=1e-4)  # z moved: the check has teeth
 
@@ -483,7 +494,7 @@ def test_next_state_parts_stay_right_as_the_cache_grows_and_wraps(bfm, buffer_si
     actor_part = buffer.next_state_parts["actor"]
     assert len(actor_part) == min(buffer_size, 1024)  # memory follows the stored rows
     with torch.no_grad():
-        expected = bfm.act_observation_part(torch.as_tensor(buffer.next_observations[:size, 0]))
+        expected = actor_observation_part(bfm.actor, torch.as_tensor(buffer.next_observations[:size, 0]))
     torch.testing.assert_close(torch.as_tensor(actor_part[:size, 0]), expected)
 
 
@@ -513,7 +524,9 @@ def test_replay_buffer_files_round_trip_without_pickle(bfm, tmp_path, steps):
     other = ReLA("BFMPolicy", ENV_ID, bfm=bfm, buffer_size=256, **FAST)
     other.load_replay_buffer(tmp_path / "buffer")
     saved, loaded = model.replay_buffer, other.replay_buffer
-    assert type(loaded) is type(saved) and (loaded.pos, loaded.full) == (saved.pos, saved.full) and loaded.full == (steps > 256)
+    assert (
+        type(loaded) is type(saved) and (loaded.pos, loaded.full) == (saved.pos, saved.full) and loaded.full == (steps > 256)
+    )
     for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(saved, name))
     np.random.seed(0)
@@ -551,8 +564,16 @@ def test_replay_buffer_files_with_two_envs_memory_optimised_and_exact_paths(bfm,
     with pytest.raises(ValueError, match="2 envs, but this model steps 1"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, **FAST).load_replay_buffer(tmp_path / "rb_100_steps.pkl")
 
-    lean = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, optimize_memory_usage=True,
-                replay_buffer_kwargs={"handle_timeout_termination": False}, **FAST)
+    lean = ReLA(
+        "BFMPolicy",
+        ENV_ID,
+        bfm=bfm,
+        replay_buffer_class=ReplayBuffer,
+        buffer_size=64,
+        optimize_memory_usage=True,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+        **FAST,
+    )
     lean.learn(40)
     lean.save_replay_buffer(tmp_path / "lean")
     lean_copy = ReLA("BFMPolicy", ENV_ID, bfm=bfm, replay_buffer_class=ReplayBuffer, buffer_size=64, **FAST)
@@ -585,3 +606,65 @@ def test_a_shipped_model_is_recorded_by_name():
     """bfm= a shipped model's name is saved as that name (the zip then loads on any install)."""
     model = ReLA("BFMPolicy", ENV_ID, bfm="pointmass_maze_hilp", **FAST)
     assert model.bfm_source == "pointmass_maze_hilp" and model.bfm.kind == "hilp"
+
+
+@pytest.mark.parametrize("kind", ["fb", "hilp", "psm"])
+def test_state_parts_reproduce_act_and_q_value(kind):
+    """ReLA's buffer stores the z-free part of pi_z(s) and the action-free part of psi(s, ., z);
+    finishing them from those parts must give the full networks' outputs (Q through the value head)."""
+    model_cls, _ = MODELS[kind]
+    torch.manual_seed(0)
+    model = model_cls(4, 2, model_cls.config_class(z_dim=8, hidden_dim=32, embedding_dim=16)).eval()
+    assert has_state_parts(model)
+    obs = torch.rand(64, 4) * 0.6 - 0.3
+    action, w = torch.rand(64, 2) * 2 - 1, torch.randn(8)
+    with torch.no_grad():
+        for latent in (model.sample_z(1)[0], model.sample_z(64)):  # one latent for the batch, or one per row
+            actions = actor_from_observation_part(model.actor, actor_observation_part(model.actor, obs), latent)
+            torch.testing.assert_close(actions, model.act(obs, latent))
+            part = successor_latent_part(model.successor_network, obs, latent.expand(64, -1))
+            value = value_from_latent_part(model.successor_network, part, obs, action, w).mean(0).squeeze(-1)
+            torch.testing.assert_close(value, model.successor_features(obs, action, latent) @ w)
+
+
+class WholeForwardsBFM(BaseBFM):
+    """A BFM that implements only the interface (act, successor_features, features,
+    reward_weights), here by calling an FB model's networks whole: it has no state parts."""
+
+    kind = "whole_forwards_test"
+
+    def __init__(self, fb: FBModel) -> None:
+        super().__init__(fb.obs_dim, fb.action_dim, fb.config, domain=fb.domain)
+        self.fb = fb
+        self.inference_buffer = fb.inference_buffer
+
+    def act(self, obs, z, deterministic=True):
+        return self.fb.act(obs, z, deterministic)
+
+    def successor_features(self, obs, action, z):
+        return self.fb.successor_features(obs, action, z)
+
+    def features(self, obs):
+        return self.fb.features(obs)
+
+    def reward_weights(self, next_obs, reward):
+        return self.fb.reward_weights(next_obs, reward)
+
+
+def test_a_bfm_without_state_parts_adapts_through_its_interface(bfm):
+    """The generic path (issue 19): ReLA on a BFM with only BaseBFM's contract caches the base
+    value, no next-state parts, and tracks ReLA on the same networks with the parts (same maths)."""
+    generic = WholeForwardsBFM(bfm)
+    assert not has_state_parts(generic)
+    obs, action, z = torch.rand(16, 4) * 0.6 - 0.3, torch.rand(16, 2) * 2 - 1, bfm.sample_z(1)[0]
+    with torch.no_grad():
+        torch.testing.assert_close(generic.q_value(obs, action, z, z), bfm.q_value(obs, action, z, z), rtol=1e-5, atol=1e-5)
+    runs = {}
+    for name, model_bfm in (("parts", bfm), ("generic", generic)):
+        model = ReLA("BFMPolicy", ENV_ID, bfm=model_bfm, action_noise=noise(), **FAST)
+        model.learn(60)
+        runs[name] = model
+    data = runs["generic"].replay_buffer.sample(8)
+    assert data.base_values is not None and data.next_state_parts is None
+    assert runs["parts"].replay_buffer.sample(8).next_state_parts
+    np.testing.assert_allclose(runs["generic"].z, runs["parts"].z, atol=1e-4)

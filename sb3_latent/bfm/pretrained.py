@@ -19,7 +19,11 @@ def pretrained_path(name: str) -> Path:
     """Folder of a shipped model; raises with the list of shipped names if unknown."""
     path = PRETRAINED_DIR / name
     if not (path / "config.json").is_file():
-        shipped = sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / "config.json").is_file()) if PRETRAINED_DIR.is_dir() else []
+        shipped = (
+            sorted(p.name for p in PRETRAINED_DIR.iterdir() if (p / "config.json").is_file())
+            if PRETRAINED_DIR.is_dir()
+            else []
+        )
         raise ValueError(f"no shipped model {name!r} in {PRETRAINED_DIR}; shipped: {shipped}")
     return path
 
@@ -55,8 +59,34 @@ def default_pretrained_name(domain: str) -> str:
             'sb3_latent.bfm.load_pretrained("facebook/metamotivo-S-1")'
         )
     if domain not in DEFAULT_PRETRAINED:
-        raise ValueError(f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead")
+        raise ValueError(
+            f"no shipped model for domain {domain!r} (shipped: {DEFAULT_PRETRAINED}); pass a checkpoint path instead"
+        )
     return DEFAULT_PRETRAINED[domain]
+
+
+def resolve_bfm(bfm: BaseBFM | str | os.PathLike | None, domain: str | None = None) -> tuple[BaseBFM, str | None]:
+    """The frozen model that a ``bfm`` argument names, and the source to record for reloading it.
+
+    :param bfm: a model (returned as is, source ``None``), a checkpoint folder (source: its
+        absolute path), a shipped model's name (source: the name), or ``None``: the default
+        shipped model of ``domain`` (source: its name).
+    :param domain: the task's domain, needed when ``bfm`` is ``None``.
+    """
+    if isinstance(bfm, BaseBFM):
+        return bfm, None
+    if isinstance(bfm, (str, os.PathLike)):
+        folder = bfm_folder(bfm)
+        # A shipped model (bfm_folder found it by name) is recorded by name, a folder by its
+        # absolute path: a recorded source then works from any working directory.
+        source = str(bfm) if folder != Path(bfm) else str(folder.resolve())
+        return load_bfm(folder), source
+    if bfm is None:
+        if domain is None:
+            raise ValueError("bfm=None needs the task's domain to pick the shipped model")
+        name = default_pretrained_name(domain)
+        return load_pretrained(name), name
+    raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
 
 
 def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size: int | None = None) -> Path:
@@ -71,7 +101,9 @@ def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size:
     :return: ``out``
     """
     if Path(out).resolve() == Path(checkpoint).resolve():
-        raise ValueError(f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder")
+        raise ValueError(
+            f"{out}: exporting a checkpoint onto itself would drop its trainer state (needed to resume); choose another folder"
+        )
     if inference_buffer_size is not None and inference_buffer_size < 1:
         raise ValueError(f"inference_buffer_size must be at least 1, got {inference_buffer_size}")
     model = load_bfm(checkpoint)

@@ -18,10 +18,11 @@ from typing import ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, TensorLike
+from sb3_latent.bfm.base import TensorLike
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
+from sb3_latent.bfm.two_tower import TwoTowerBFM
 
 
 @dataclasses.dataclass
@@ -75,7 +76,7 @@ class SFConfig:
     PRESETS: ClassVar[tuple[str, ...]] = ("cpu", "paper")
 
 
-class SFModel(BaseBFM):
+class SFModel(TwoTowerBFM):
     """A frozen successor-feature BFM: the feature map phi, twin successor features psi and the
     actor pi(s, z) (paper appendix: psi has FB's F architecture, the actor FB's policy one).
 
@@ -87,7 +88,14 @@ class SFModel(BaseBFM):
     #: Project phi onto the sqrt(d) sphere (PSM's l2 normalisation) or keep it free (HILP).
     normalize_features: ClassVar[bool]
 
-    def __init__(self, obs_dim: int, action_dim: int, config: SFConfig | None = None, domain: str | None = None, preset: str | None = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        config: SFConfig | None = None,
+        domain: str | None = None,
+        preset: str | None = None,
+    ):
         config = config or self.config_class()
         super().__init__(obs_dim, action_dim, config, domain=domain, preset=preset)
         self.feature_net = FeatureNetwork(
@@ -99,17 +107,6 @@ class SFModel(BaseBFM):
     @property
     def successor_network(self) -> ForwardNetwork:
         return self.sf_net
-
-    def act(self, obs: TensorLike, z: TensorLike, deterministic: bool = True) -> torch.Tensor:
-        action = self.actor(*self._obs_and_z(obs, z))
-        if deterministic:
-            return action
-        noise = (torch.randn_like(action) * self.config.actor_noise).clamp(-self.config.actor_noise_clip, self.config.actor_noise_clip)
-        return (action + noise).clamp(-1.0, 1.0)
-
-    def successor_features(self, obs: TensorLike, action: TensorLike, z: TensorLike) -> torch.Tensor:
-        obs, z = self._obs_and_z(obs, z)
-        return self.sf_net(obs, self._action(action, len(obs)), z).mean(0)
 
     def features(self, obs: TensorLike) -> torch.Tensor:
         return self.feature_net(self._obs(obs))
@@ -125,7 +122,7 @@ class SFModel(BaseBFM):
 
 
 class SFTrainer(BaseTrainer):
-    """Feature learning, successor features and the TD3 actor (README.md, "The BFMs").
+    """Feature learning, successor features and the TD3 actor.
 
     One :meth:`update` is, depending on the phase (``feature_steps``, ``joint_features``), a
     step of the subclass's :meth:`feature_losses` and/or the successor-feature step: the
@@ -191,7 +188,11 @@ class SFTrainer(BaseTrainer):
         return {"target_sf": self.target_sf, "target_features": self.target_features}
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"feature_optimizer": self.feature_optimizer, "sf_optimizer": self.sf_optimizer, "actor_optimizer": self.actor_optimizer}
+        return {
+            "feature_optimizer": self.feature_optimizer,
+            "sf_optimizer": self.sf_optimizer,
+            "actor_optimizer": self.actor_optimizer,
+        }
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         config = self.model.config
@@ -220,7 +221,12 @@ class SFTrainer(BaseTrainer):
         }
 
     def _sf_loss_eager(
-        self, batch: TransitionBatch, z_prior: torch.Tensor, goal_rows: torch.Tensor, use_goal: torch.Tensor, target_noise: torch.Tensor
+        self,
+        batch: TransitionBatch,
+        z_prior: torch.Tensor,
+        goal_rows: torch.Tensor,
+        use_goal: torch.Tensor,
+        target_noise: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         model, config = self.model, self.model.config
         with torch.no_grad():

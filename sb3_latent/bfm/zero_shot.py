@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.envs import parse_env_id, relabel
 
 
 def _env_id(env: str | gym.Env) -> str:
@@ -22,8 +24,6 @@ def _env_id(env: str | gym.Env) -> str:
 def task_reward_weights(bfm: BaseBFM, env: str | gym.Env) -> torch.Tensor:
     """w_r for a task: its reward, relabelled over the model's inference buffer, regressed on
     the features (no env interaction). ``env`` is a task env or its id."""
-    from sb3_latent.envs import parse_env_id, relabel
-
     buffer = bfm.inference_buffer
     if buffer is None:
         raise ValueError("this BFM has no inference buffer: attach one with set_inference_buffer() before inferring z")
@@ -69,7 +69,10 @@ def evaluate_latents(
     """
     z = torch.as_tensor(z, dtype=torch.float32)
     if z.shape not in ((bfm.z_dim,), (n_episodes, bfm.z_dim)):
-        raise ValueError(f"z has shape {tuple(z.shape)}, expected [{bfm.z_dim}] or [{n_episodes}, {bfm.z_dim}] (z_dim {bfm.z_dim}, n_episodes {n_episodes})")
+        raise ValueError(
+            f"z has shape {tuple(z.shape)}, expected [{bfm.z_dim}] or [{n_episodes}, {bfm.z_dim}] "
+            f"(z_dim {bfm.z_dim}, n_episodes {n_episodes})"
+        )
     if env_id.endswith("-latent-v0"):
         raise ValueError(f"{env_id} is a latent env: pi_z runs on its task env, {env_id.replace('-latent-v0', '-v0')}")
     envs = gym.make_vec(env_id, num_envs=n_episodes, **(env_kwargs or {}))

@@ -33,6 +33,7 @@ __all__ = [
     "DMCVectorEnv",
     "all_env_ids",
     "combine",
+    "domains_with_envs",
     "humenv_env_ids",
     "env_id",
     "flatten_observation",
@@ -45,17 +46,16 @@ __all__ = [
 ]
 
 
+def domains_with_envs() -> list[str]:
+    """The domains whose task ids exist here: the four DMC ones, and HumEnv when humenv is installed."""
+    return [*TASKS, humenv.DOMAIN] if humenv.available() else list(TASKS)
+
+
 def register_envs() -> None:
     """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks and the registered ones
-    (``gym.make`` and ``gym.make_vec``), ``sb3_latent/humenv-<task>-v0`` for HumEnv's 54 when humenv
-    is installed, and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
-    (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
-    any other with ``gym.make(id, bfm=path)``)."""
-    # Imported here: the latent env itself imports this package.
-    from sb3_latent.latent_env import latent_env_id
-
-    domains = [*TASKS, humenv.DOMAIN] if humenv.available() else list(TASKS)
-    for domain in domains:
+    (``gym.make`` and ``gym.make_vec``), and ``sb3_latent/humenv-<task>-v0`` for HumEnv's 54 when humenv
+    is installed; their latent envs are registered by :func:`sb3_latent.latent_env.register_latent_envs`."""
+    for domain in domains_with_envs():
         for task in task_names(domain):
             id = env_id(domain, task)
             if id not in gym.registry and domain == humenv.DOMAIN:
@@ -74,7 +74,3 @@ def register_envs() -> None:
                     max_episode_steps=EPISODE_STEPS,
                     kwargs={"domain": domain, "task": task},
                 )
-            latent_id = latent_env_id(domain, task)
-            if latent_id not in gym.registry:
-                # No step limit here: the wrapped task env truncates its episodes itself.
-                gym.register(id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": id})

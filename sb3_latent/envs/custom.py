@@ -233,10 +233,12 @@ def register_task(domain: str, name: str, reward: Reward, batched_reward: Batche
             f"got {type(batched_reward).__name__}"
         )
     REGISTERED_TASKS[domain][name] = RegisteredTask(domain, name, reward, batched_reward)
-    # Imported here: the package imports this module.
+    # Imported here: the package imports this module, and the latent env imports the package.
     from sb3_latent.envs import register_envs
+    from sb3_latent.latent_env import register_latent_envs
 
     register_envs()
+    register_latent_envs()
     return env_id(domain, name)
 
 

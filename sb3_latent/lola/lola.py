@@ -106,11 +106,11 @@ def batched_policy(bfm: BaseBFM, n: int) -> Callable[[th.Tensor, th.Tensor], th.
     ``[n, d]``): ``bfm.act`` traced once for that shape, then frozen and passed through
     ``torch.jit.optimize_for_inference``; ``bfm.act`` itself where a model cannot be traced.
 
-    At LoLA's batch sizes the eager call is dominated by per-op overhead: tracing cuts it by a
-    third to a half, and freezing (the weights become constants: the BFM is frozen during
-    adaptation) with the inference passes by another quarter. The outputs match ``bfm.act`` up
-    to float rounding (about 1e-6). The trace goes through a module holding the BFM, so a model
-    whose weights still require grad (one built in memory rather than loaded) is traced too.
+    At LoLA's batch sizes the eager call is dominated by per-op overhead, which tracing and
+    freezing (the weights become constants: the BFM is frozen during adaptation) remove
+    (measured: ``benchmarks/results/ab_compare/``). The outputs match ``bfm.act`` up to float
+    rounding (about 1e-6). The trace goes through a module holding the BFM, so a model whose
+    weights still require grad (one built in memory rather than loaded) is traced too.
     """
 
     def act(obs: th.Tensor, z: th.Tensor) -> th.Tensor:
@@ -171,10 +171,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     :param policy: ``"BFMPolicy"`` (:class:`LatentGaussianPolicy`) or a subclass of it.
     :param env: a :class:`~sb3_latent.latent_env.BFMLatentEnv`, its id, or a VecEnv of such envs
         (only the first is read: LoLA steps its own batch of task envs).
-    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule. The
-        defaults of ``learning_rate``, ``lookahead_horizon`` and ``reset_prob`` won a sweep over
-        the 7 pointmass tasks on the shipped FB (``benchmarks/lola_sweep.sh``,
-        ``benchmarks/results/lola_sweep/``).
+    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule.
     :param n_trajectories: trajectories per update, m * k (paper: 10).
     :param n_latents_per_state: latents k rolled out from each start state (paper: 5).
     :param lookahead_horizon: rollout length n (paper sweep: 50, 100, 250).
@@ -216,7 +213,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         if env is None and _init_setup_model:
-            raise ValueError("LoLA needs a latent env (a BFMLatentEnv or an id such as 'sb3_latent/pointmass_maze-reach_top_left-latent-v0')")
+            raise ValueError(
+                "LoLA needs a latent env: a BFMLatentEnv or an id such as 'sb3_latent/pointmass_maze-reach_top_left-latent-v0'"
+            )
         super().__init__(
             policy,
             env,
@@ -281,7 +280,8 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         latent_env = env.get_attr("unwrapped", indices=0)[0]
         if not isinstance(latent_env, BFMLatentEnv):
             raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
-        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, latent_env.bfm_path or type(latent_env.bfm).__name__)
+        source = latent_env.bfm_path or type(latent_env.bfm).__name__
+        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, source)
         return latent_env
 
     def _setup_task(self, latent_env: BFMLatentEnv | None = None) -> None:
@@ -348,7 +348,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         return states
 
     @th.no_grad()
-    def collect_lookahead_returns(self, start_states: np.ndarray, latents: th.Tensor, callback: BaseCallback) -> th.Tensor | None:
+    def collect_lookahead_returns(
+        self, start_states: np.ndarray, latents: th.Tensor, callback: BaseCallback
+    ) -> th.Tensor | None:
         """Roll out pi_z of every latent from its start state for ``lookahead_horizon`` steps, in one batch.
 
         Adds the steps to ``num_timesteps``, calls the callback once per env step, and stores
@@ -369,8 +371,8 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         store_step = np.random.randint(1, self.lookahead_horizon + 1)
         device = bfm.device
         for step in range(1, self.lookahead_horizon + 1):
-            # inference_mode rather than no_grad: skipping autograd's version and view tracking cuts
-            # a quarter of the cost of this small batched forward, the largest cost of a step.
+            # inference_mode rather than no_grad: no autograd version or view tracking on this
+            # small batched forward, the largest cost of a step.
             with th.inference_mode():
                 action = task.act(th.from_numpy(obs).to(device), z).cpu().numpy()
             obs, reward, _, _, _ = task.rollout_env.step(action)
@@ -470,7 +472,9 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         """
         if self._task is None:
             raise ValueError("this LoLA model has no env: pass one to LoLA.load(path, env=...) or call set_env()")
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         updates = 0
         while self.num_timesteps < total_timesteps:

@@ -6,8 +6,7 @@ frozen part of that work is the same at every update that samples the transition
 - the base term of the critic (paper eq. (3)), psi(s, a, z_r)^T w_r of the stored (s, a);
 - at the next state s': the z-independent part of pi_z(s') (the observation's share of the
   actor's first layers) and the action-independent part of psi(s', ., z_r) (its (s, z)
-  tower), see :meth:`~sb3_latent.bfm.BaseBFM.act_observation_part` and
-  :meth:`~sb3_latent.bfm.BaseBFM.successor_latent_part`. An update then only runs the
+  tower), see :mod:`sb3_latent.rela.state_parts`. An update then only runs the
   z-dependent rest of pi_z(s') and the action-dependent rest of psi(s', pi_z(s'), z_r).
 
 :class:`BaseValueReplayBuffer` computes both in batched forwards over the transitions added
@@ -154,7 +153,8 @@ class BaseValueReplayBuffer(ReplayBuffer):
             base_values = self.to_torch(self.base_values[batch_inds, env_indices].reshape(-1, 1), copy=False)
         next_state_parts = None
         if self._next_state_parts_fn is not None:
-            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices], copy=False) for name, part in self.next_state_parts.items()}
+            parts = self.next_state_parts.items()
+            next_state_parts = {name: self.to_torch(part[batch_inds, env_indices], copy=False) for name, part in parts}
         return BaseValueReplayBufferSamples(
             *(self.to_torch(array, copy=False) for array in data), base_values=base_values, next_state_parts=next_state_parts
         )
