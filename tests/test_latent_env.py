@@ -13,7 +13,7 @@ from sb3_latent.bfm import (
     infer_task_z,
     task_reward_weights,
 )
-from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.bfm.pretrained import DEFAULT_PRETRAINED, PRETRAINED_DIR
 from sb3_latent.latent_env import latent_env_id
 
 TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
@@ -82,12 +82,14 @@ def test_action_noise_is_seeded_and_clipped(tiny_fb_path):
         BFMLatentEnv(TASK, tiny_fb_path, action_noise=-1.0)
 
 
-def test_registered_ids_and_env_checker(tiny_fb_path):
+def test_registered_ids_and_env_checker(tiny_fb_path, monkeypatch):
     env = gym.make(LATENT, bfm=tiny_fb_path)
     assert isinstance(env.unwrapped, BFMLatentEnv) and env.spec.id == LATENT
     check_env(env.unwrapped, skip_render_check=True)
     assert latent_env_id("walker", "flip") in gym.registry
-    with pytest.raises(ValueError, match="no shipped model for domain 'walker'"):
+    # A domain without a default model asks for a checkpoint, by name.
+    monkeypatch.delitem(DEFAULT_PRETRAINED, "walker")
+    with pytest.raises(ValueError, match="walker"):
         gym.make(latent_env_id("walker", "flip"))
 
 

@@ -12,7 +12,12 @@ from sb3_latent.bfm.base import BaseBFM, load_bfm
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 
 #: The embedded default model of each domain.
-DEFAULT_PRETRAINED = {"pointmass_maze": "pointmass_maze_fb"}
+DEFAULT_PRETRAINED = {
+    "pointmass_maze": "pointmass_maze_fb",
+    "walker": "walker_fb",
+    "cheetah": "cheetah_fb",
+    "quadruped": "quadruped_fb",
+}
 
 
 def pretrained_path(name: str) -> Path:
