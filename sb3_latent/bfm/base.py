@@ -4,7 +4,8 @@ A checkpoint is a folder:
 
 - ``config.json``: model kind, preset, obs/action dims, z_dim, domain, package and format
   versions, the model's config dataclass, and the SHA-256 of each ``.safetensors`` file of the
-  folder (``sha256``; checkpoints written before it was added have none);
+  folder (``sha256``; a file without one, as in checkpoints written before it was added, loads
+  unverified, with a warning);
 - ``model.safetensors``: the network weights;
 - ``inference_buffer.safetensors``: states from the pretraining data (observations, the
   actions taken, next observations and next physics states), relabelled with a task reward
@@ -12,18 +13,22 @@ A checkpoint is a folder:
 
 Nothing is ever unpickled. Every problem found while loading raises :class:`CheckpointError`
 naming the file and the field; a file whose bytes changed since it was saved (damage inside
-the weights that leaves the file readable) fails its SHA-256.
+the weights that leaves the file readable) fails its SHA-256. A non-finite weight or
+inference-buffer entry is neither saved nor loaded: the error names the tensor.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
+import glob
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -50,6 +55,58 @@ TensorLike = torch.Tensor | np.ndarray
 
 class CheckpointError(ValueError):
     """A checkpoint folder that cannot be loaded; the message names the file and field."""
+
+
+def _config_value_error(name: str, value: float | int, default: object) -> str | None:
+    """What is wrong with ``value`` for the BFM config field ``name`` (whose default is
+    ``default``), or None if it lies in the field's domain."""
+    if isinstance(default, bool):
+        return None
+    if isinstance(default, int):  # sizes and update counts
+        low = 0 if name == "feature_steps" else 1
+        return None if value >= low else f"expected an int >= {low}"
+    if not math.isfinite(value):
+        return "expected a finite number"
+    if "discount" in name:
+        return None if 0 < value < 1 else "expected a discount in (0, 1)"
+    if name.startswith("lr_"):
+        return None if value > 0 else "expected a learning rate > 0"
+    if name.endswith("tau"):
+        return None if 0 < value <= 1 else "expected a Polyak rate in (0, 1]"
+    if name.endswith("prob") or name == "expectile":
+        return None if 0 <= value <= 1 else "expected a value in [0, 1]"
+    if name == "weight_ema":
+        return None if 0 <= value < 1 else "expected a decay in [0, 1)"
+    if name in ("actor_noise", "actor_noise_clip", "ortho_coef", "reward_ridge"):
+        return None if value >= 0 else "expected a value >= 0"
+    return None
+
+
+def check_config_values(config: Any) -> None:
+    """Raise a ``ValueError`` naming the first field of a BFM config dataclass outside its
+    domain: sizes >= 1 (``feature_steps`` >= 0), every float finite, discounts in (0, 1),
+    learning rates > 0, Polyak rates in (0, 1], probabilities and the expectile in [0, 1],
+    ``weight_ema`` in [0, 1), noise scales and loss weights >= 0. The configs call it on
+    construction, so that a bad ``--set`` value or an edited ``config.json`` stops before training."""
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if not isinstance(value, (int, float)):
+            continue  # a wrong type is reported where the config is read (load_bfm, --set)
+        problem = _config_value_error(field.name, value, field.default)
+        if problem is not None:
+            raise ValueError(f"{type(config).__name__}.{field.name} is {value!r}: {problem}")
+
+
+def check_finite_tensors(tensors: dict[str, TensorLike], where: str) -> None:
+    """Raise a :class:`CheckpointError` naming the first floating-point tensor of ``tensors``
+    that holds a NaN or an infinity; ``where`` names the file in the message."""
+    for key, value in tensors.items():
+        if isinstance(value, torch.Tensor):
+            finite = not value.is_floating_point() or bool(torch.isfinite(value).all())
+        else:
+            finite = value.dtype.kind != "f" or bool(np.isfinite(value).all())
+        if not finite:
+            raise CheckpointError(f"{where}: tensor {key!r} holds non-finite values (NaN or inf)")
 
 
 @dataclasses.dataclass
@@ -312,16 +369,23 @@ class BaseBFM(nn.Module, abc.ABC):
                 f"{path} holds {', '.join(lost)} (a training run's state, needed to resume it), which saving a model there "
                 "would delete: save to another folder"
             )
+        # A non-finite weight (a diverged run) never replaces a checkpoint: checked before anything is written.
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        extra = {name: {k: v.detach().cpu().contiguous() for k, v in t.items()} for name, t in (extra_files or {}).items()}
+        buffer = None
+        if self.inference_buffer is not None:
+            buffer = {name: np.ascontiguousarray(getattr(self.inference_buffer, name)) for name in InferenceBuffer.field_names()}
+        for name, tensors in ((WEIGHTS_FILE, state), (BUFFER_FILE, buffer or {}), *extra.items()):
+            check_finite_tensors(tensors, f"{path / name} (not saved; what {path} held is kept)")
         path.parent.mkdir(parents=True, exist_ok=True)
+        recover_interrupted_save(path)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
-            state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
             save_torch_file(state, str(tmp / WEIGHTS_FILE))
-            if self.inference_buffer is not None:
-                buffer = {name: np.ascontiguousarray(getattr(self.inference_buffer, name)) for name in InferenceBuffer.field_names()}
+            if buffer is not None:
                 save_numpy_file(buffer, str(tmp / BUFFER_FILE))
-            for name, tensors in (extra_files or {}).items():
-                save_torch_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / name))
+            for name, tensors in extra.items():
+                save_torch_file(tensors, str(tmp / name))
             checksums = {file.name: file_sha256(file) for file in sorted(tmp.glob("*.safetensors"))}
             (tmp / CONFIG_FILE).write_text(json.dumps({**self.config_dict(), "sha256": checksums}, indent=2))
             _replace_dir(tmp, path)
@@ -373,20 +437,24 @@ def _is_checkpoint_file(path: Path) -> bool:
 
 
 def recover_interrupted_save(path: str | os.PathLike) -> None:
-    """Put back the previous checkpoint if a save was interrupted between moving it aside (as
-    ``.<name>.old``) and moving the new one in: then ``.<name>.old`` is the only copy left."""
+    """Clean up after a save of the checkpoint ``path`` that was killed: put back the previous
+    checkpoint if the save was interrupted between moving it aside (as ``.<name>.old``) and
+    moving the new one in (then ``.<name>.old`` is the only copy left), and delete the
+    temporary folders (``.<name>.<random>``) of saves killed while writing."""
     path = Path(path)
     old = path.with_name(f".{path.name}.old")
     if old.is_dir() and not path.exists():
         old.rename(path)
+    for orphan in path.parent.glob(f".{glob.escape(path.name)}.*"):
+        if orphan != old and orphan.is_dir() and len(orphan.name) == len(path.name) + 10:  # mkdtemp's 8 random characters
+            shutil.rmtree(orphan, ignore_errors=True)
 
 
 def _replace_dir(new: Path, path: Path) -> None:
     """Move ``new`` to ``path``, keeping the old folder until the new one is in place (and
     putting it back if that fails). What the old folder holds besides checkpoint files (a
     README, notes) is copied into the new one: saving a model over a folder never deletes a
-    user's files."""
-    recover_interrupted_save(path)
+    user's files. Call :func:`recover_interrupted_save` before writing ``new``."""
     old = path.with_name(f".{path.name}.old")
     shutil.rmtree(old, ignore_errors=True)  # a stale copy: the checkpoint it backed up is in place
     if path.exists():
@@ -449,7 +517,7 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     cls = _MODEL_KINDS[config["kind"]]
     try:
         model_config = cls.config_class(**config["config"])
-    except TypeError as error:
+    except (TypeError, ValueError) as error:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'config' does not fit {cls.config_class.__name__} ({error})") from error
     for field in dataclasses.fields(model_config):
         value, default = getattr(model_config, field.name), field.default
@@ -471,12 +539,14 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
                 f"{path / WEIGHTS_FILE}: tensor {key!r} has shape {tuple(weights[key].shape)}, expected {tuple(value.shape)} "
                 f"(from {CONFIG_FILE}: obs_dim={config['obs_dim']}, action_dim={config['action_dim']}, z_dim={config['z_dim']})"
             )
+    check_finite_tensors(weights, str(path / WEIGHTS_FILE))
     model.load_state_dict(weights)
     if BUFFER_FILE in config.get("sha256", {}) or (path / BUFFER_FILE).exists():
         arrays = read_safetensors(path / BUFFER_FILE, torch_tensors=False)
         missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
         if missing:
             raise CheckpointError(f"{path / BUFFER_FILE}: arrays missing {missing}")
+        check_finite_tensors(arrays, str(path / BUFFER_FILE))
         try:
             model.set_inference_buffer(InferenceBuffer(**{name: arrays[name] for name in InferenceBuffer.field_names()}))
         except ValueError as error:
@@ -499,7 +569,8 @@ def file_sha256(file: Path) -> str:
 def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
     """The tensors of a checkpoint's safetensors file (torch tensors, or numpy arrays). A
     missing, truncated or unreadable file, or one whose SHA-256 differs from the one its
-    folder's ``config.json`` recorded, is a :class:`CheckpointError` naming it."""
+    folder's ``config.json`` recorded, is a :class:`CheckpointError` naming it; a file with no
+    recorded SHA-256 is read with a warning."""
     if not file.is_file():
         listed = " (config.json lists it)" if file.name in _recorded_checksums(file.parent) else ""
         raise CheckpointError(f"{file}: file missing{listed}")
@@ -508,6 +579,8 @@ def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
     except (SafetensorError, OSError, ValueError) as error:
         raise CheckpointError(f"{file}: unreadable or truncated safetensors file ({error})") from error
     expected = _recorded_checksums(file.parent).get(file.name)
-    if expected is not None and file_sha256(file) != expected:
+    if expected is None:
+        warnings.warn(f"{file}: {CONFIG_FILE} records no SHA-256 for it (field 'sha256'): loaded unverified", stacklevel=2)
+    elif file_sha256(file) != expected:
         raise CheckpointError(f"{file}: its bytes differ from the SHA-256 recorded in {CONFIG_FILE} (damaged or changed since it was saved)")
     return tensors

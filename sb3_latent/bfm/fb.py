@@ -12,7 +12,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, TensorLike, register_bfm
+from sb3_latent.bfm.base import BaseBFM, TensorLike, check_config_values, register_bfm
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
@@ -67,6 +67,9 @@ class FBConfig:
     weight_ema: float = 0.999
 
     PRESETS: ClassVar[tuple[str, ...]] = ("cpu", "paper")
+
+    def __post_init__(self) -> None:
+        check_config_values(self)
 
     @classmethod
     def preset(cls, name: str, domain: str | None = None, **overrides: Any) -> FBConfig:
@@ -282,16 +285,13 @@ class FBTrainer(BaseTrainer):
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         model, config = self.model, self.model.config
         fb_loss, fb_offdiag, fb_diag, ortho_loss, z = self._fb_losses(batch, **self._draw_noise(len(batch.obs)))
-        self.fb_optimizer.zero_grad(set_to_none=True)
-        fb_loss.backward()
-        self.fb_optimizer.step()
+        if not self.step_if_finite(self.fb_optimizer, fb_loss, "fb_loss"):
+            return self.skip_update()
 
         # Actor step on the freshly updated F (the order of the reference update).
         model.forward_net.requires_grad_(False)
         actor_loss, q = self._actor_loss(batch.obs, z.detach())
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
+        self.step_if_finite(self.actor_optimizer, actor_loss, "actor_loss")
         model.forward_net.requires_grad_(True)
 
         self._soft_update(config.tau)

@@ -18,7 +18,7 @@ from typing import ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, TensorLike
+from sb3_latent.bfm.base import BaseBFM, TensorLike, check_config_values
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
@@ -73,6 +73,9 @@ class SFConfig:
     reward_ridge: float = 1e-5
 
     PRESETS: ClassVar[tuple[str, ...]] = ("cpu", "paper")
+
+    def __post_init__(self) -> None:
+        check_config_values(self)
 
 
 class SFModel(BaseBFM):
@@ -199,13 +202,15 @@ class SFTrainer(BaseTrainer):
         logs: dict[str, float] = {}
         if in_feature_phase or config.joint_features:
             losses = self._feature_losses(batch, **self.feature_noise(len(batch.obs)))
-            self.feature_optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            self.feature_optimizer.step()
+            if not self.step_if_finite(self.feature_optimizer, losses["loss"], "feature_loss"):
+                return self.skip_update()
             self._feature_soft_update(config.feature_tau)
             logs.update({name: value.item() for name, value in losses.items() if name != "loss"})
         if not in_feature_phase:
-            logs.update(self._sf_step(batch))
+            sf_logs = self._sf_step(batch)
+            if sf_logs is None and not logs:  # the successor-feature step was the update's only one
+                return self.skip_update()
+            logs.update(sf_logs or {})
         self.after_update()
         return logs
 
@@ -239,19 +244,18 @@ class SFTrainer(BaseTrainer):
         q = (self.model.sf_net(obs, self.model.actor(obs, z), z) * z).sum(-1).min(0).values
         return -q.mean(), q.mean()
 
-    def _sf_step(self, batch: TransitionBatch) -> dict[str, float]:
+    def _sf_step(self, batch: TransitionBatch) -> dict[str, float] | None:
+        """The successor-feature and actor steps; ``None`` if the Q-loss was not finite (then
+        neither psi nor the actor moved)."""
         model, config = self.model, self.model.config
         sf_loss, z = self._sf_loss(batch, **self._sf_noise(len(batch.obs)))
-        self.sf_optimizer.zero_grad(set_to_none=True)
-        sf_loss.backward()
-        self.sf_optimizer.step()
+        if not self.step_if_finite(self.sf_optimizer, sf_loss, "sf_loss"):
+            return None
 
         # Actor step on the freshly updated psi, whose weight gradients are switched off.
         model.sf_net.requires_grad_(False)
         actor_loss, q = self._actor_loss(batch.obs, z)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_optimizer.step()
+        self.step_if_finite(self.actor_optimizer, actor_loss, "actor_loss")
         model.sf_net.requires_grad_(True)
 
         self._sf_soft_update(config.tau)

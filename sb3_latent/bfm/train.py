@@ -45,8 +45,9 @@ from sb3_latent.bfm.buffer import OfflineReplay
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
 from sb3_latent.bfm.psm import PSMModel, PSMTrainer
-from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer
+from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer, NonFiniteTrainingError
 from sb3_latent.bfm.zero_shot import evaluate_latents, infer_task_z
+from sb3_latent.cli import add_debug_flag, int_at_least, run_cli
 
 #: model name -> (frozen model class, trainer class)
 MODELS: dict[str, tuple[type[BaseBFM], type[BaseTrainer]]] = {
@@ -85,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--domain", required=True, help="task domain of the data, e.g. pointmass_maze")
     parser.add_argument("--dataset", required=True, nargs="+", help="ExoRL-format buffer folder(s) (the .../buffer folders of the episode files)")
-    parser.add_argument("--steps", type=int, required=True, help="total gradient updates (a resumed run continues up to it)")
+    parser.add_argument(
+        "--steps", type=int_at_least(1), required=True, help="total gradient updates (a resumed run continues up to it)"
+    )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     parser.add_argument(
@@ -106,15 +109,17 @@ def build_parser() -> argparse.ArgumentParser:
         default="highest",
         help="torch.set_float32_matmul_precision: 'medium' lets fp32 matmuls run in bf16 on CPUs with AMX (faster, less precise)",
     )
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--checkpoint-every", type=int, default=5000)
-    parser.add_argument("--eval-every", type=int, default=5000)
+    parser.add_argument("--threads", type=int_at_least(0), default=0, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--checkpoint-every", type=int_at_least(1), default=5000)
+    parser.add_argument("--eval-every", type=int_at_least(1), default=5000)
     parser.add_argument("--eval-tasks", default="all", help="comma-separated task names of the domain, 'all' or 'none'")
-    parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--log-every", type=int, default=500)
-    parser.add_argument("--inference-buffer-size", type=int, default=50_000, help="rows kept for reward inference")
-    parser.add_argument("--max-episodes", type=int, default=None, help="read at most this many episodes per dataset folder")
-    return parser
+    parser.add_argument("--eval-episodes", type=int_at_least(1), default=10)
+    parser.add_argument("--log-every", type=int_at_least(1), default=500)
+    parser.add_argument("--inference-buffer-size", type=int_at_least(1), default=50_000, help="rows kept for reward inference")
+    parser.add_argument(
+        "--max-episodes", type=int_at_least(1), default=None, help="read at most this many episodes per dataset folder"
+    )
+    return add_debug_flag(parser)
 
 
 def load_dataset(folders: list[str], max_episodes: int | None, domain: str | None = None):
@@ -248,6 +253,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         overrides = parse_overrides(model_cls.config_class, args.overrides)
     except ValueError as error:
         raise SystemExit(str(error)) from error
+    try:  # each value in its field's domain (discount in (0, 1), sizes >= 1, ...), before the data is read
+        model_cls.config_class.preset(args.preset, args.domain, **overrides)
+    except ValueError as error:
+        raise SystemExit(f"--set: {error}") from error
     data = load_dataset(args.dataset, args.max_episodes, args.domain)
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
     buffer = InferenceBuffer(
@@ -335,12 +344,19 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     start = time.time()
     with tqdm(total=args.steps, initial=trainer.num_updates, desc=f"{args.model} pretraining", unit="upd") as bar:
         while trainer.num_updates < args.steps:
-            losses = trainer.update(replay.sample(batch_size, trainer.generator))
+            try:
+                losses = trainer.update(replay.sample(batch_size, trainer.generator))
+            except NonFiniteTrainingError as error:
+                kept = f"{checkpoint_dir} keeps the last good one" if checkpoint_dir.exists() else "no checkpoint written"
+                raise SystemExit(f"{error}; {kept}") from error
+            if not losses:  # skipped: a non-finite loss or gradient (counted by the trainer)
+                continue
             bar.update(1)
             step = trainer.num_updates
             if step % args.log_every == 0:
                 for key, value in losses.items():
                     logger.record(f"train/{key}", value)
+                logger.record("train/nonfinite_skipped_steps", sum(trainer.nonfinite_steps.values()))
                 logger.record("time/updates_per_s", bar.format_dict["rate"] or 0.0)
             if tasks and step % args.eval_every == 0:
                 evaluate()
@@ -349,8 +365,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             if step % args.log_every == 0 or step % args.eval_every == 0:
                 logger.record("time/updates", step)
                 logger.dump(step)
-    if not checkpoint_dir.exists():  # --steps 0, or a run resumed at its end: still leave a model
-        save()
     tqdm.write(f"done: {trainer.num_updates} updates in {time.time() - start:.0f} s; model at {checkpoint_dir}")
     return checkpoint_dir
 
@@ -361,4 +375,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

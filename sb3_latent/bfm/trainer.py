@@ -16,6 +16,11 @@ from sb3_latent.bfm.buffer import TransitionBatch
 TRAINER_FILE = "trainer.safetensors"
 
 
+class NonFiniteTrainingError(FloatingPointError):
+    """Training stopped: :attr:`BaseTrainer.max_nonfinite_in_a_row` updates in a row had a
+    non-finite loss or gradient. The message names the update and the loss."""
+
+
 class BaseTrainer(abc.ABC):
     """Owns the trainable copy of a BFM, its target networks and optimisers.
 
@@ -31,6 +36,9 @@ class BaseTrainer(abc.ABC):
     """
 
     PRECISIONS = ("fp32", "bf16")
+    #: Updates in a row with a non-finite loss or gradient after which :meth:`update` raises
+    #: :class:`NonFiniteTrainingError` (a diverged model, or data that breaks it).
+    max_nonfinite_in_a_row = 20
 
     def __init__(self, model: BaseBFM, seed: int = 0, compile: bool = False, precision: str = "fp32") -> None:
         if precision not in self.PRECISIONS:
@@ -40,6 +48,10 @@ class BaseTrainer(abc.ABC):
         self.model = model.train().requires_grad_(True)
         self.generator = torch.Generator(device=model.device).manual_seed(seed)
         self.num_updates = 0
+        #: Optimiser steps skipped for a non-finite loss or gradient, by loss name.
+        self.nonfinite_steps: dict[str, int] = {}
+        self._nonfinite_in_a_row = 0
+        self._nonfinite_this_update: tuple[str, float] | None = None
         self.ema_model: BaseBFM | None = None
         if model.config.weight_ema > 0:
             buffer, model.inference_buffer = model.inference_buffer, None
@@ -66,7 +78,47 @@ class BaseTrainer(abc.ABC):
 
     @abc.abstractmethod
     def update(self, batch: TransitionBatch) -> dict[str, float]:
-        """One gradient step; returns the losses to log."""
+        """One gradient step; returns the losses to log. An update whose first loss (or one of
+        its gradients) is not finite changes nothing and is not counted in ``num_updates``
+        (:meth:`skip_update`); a later non-finite loss skips its own optimiser step."""
+
+    def step_if_finite(self, optimizer: torch.optim.Optimizer, loss: torch.Tensor, name: str) -> bool:
+        """Backward ``loss`` and step ``optimizer``, unless the loss or a gradient is NaN or
+        inf: then the gradients are dropped, the weights and the optimiser state keep their
+        values, the skip is counted in :attr:`nonfinite_steps` under ``name``, and ``False`` is
+        returned."""
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        # One check (and one sync) for the loss and every gradient.
+        if bool(torch.isfinite(torch.stack([loss.detach().float(), *torch._foreach_norm(grads)])).all()):
+            optimizer.step()
+            return True
+        optimizer.zero_grad(set_to_none=True)
+        self.nonfinite_steps[name] = self.nonfinite_steps.get(name, 0) + 1
+        self._nonfinite_this_update = (name, loss.item())
+        return False
+
+    def _count_nonfinite_update(self) -> None:
+        """Count an update that had a non-finite step; raise once there were too many in a row."""
+        if self._nonfinite_this_update is None:
+            self._nonfinite_in_a_row = 0
+            return
+        name, value = self._nonfinite_this_update
+        self._nonfinite_this_update = None
+        self._nonfinite_in_a_row += 1
+        if self._nonfinite_in_a_row >= self.max_nonfinite_in_a_row:
+            raise NonFiniteTrainingError(
+                f"update {self.num_updates + 1}: {name} is {value} (or one of its gradients is not finite), "
+                f"the {self._nonfinite_in_a_row}th update in a row with a non-finite loss or gradient: training stopped "
+                "(look for outliers in the data, or lower the learning rates)"
+            )
+
+    def skip_update(self) -> dict[str, float]:
+        """End an update whose first optimiser step was skipped by :meth:`step_if_finite`:
+        nothing changed, ``num_updates`` stays; returns no losses."""
+        self._count_nonfinite_update()
+        return {}
 
     @abc.abstractmethod
     def target_modules(self) -> dict[str, torch.nn.Module]:
@@ -83,6 +135,7 @@ class BaseTrainer(abc.ABC):
 
     def after_update(self) -> None:
         """Count the update and move the weight average (with the usual warm-up of its decay)."""
+        self._count_nonfinite_update()
         self.num_updates += 1
         if self.ema_model is not None:
             decay = min(self.model.config.weight_ema, (1 + self.num_updates) / (10 + self.num_updates))

@@ -9,12 +9,15 @@ physics state at ``observation[i]``. Stored rewards are not to be trusted: relab
 ``physics`` (:func:`sb3_latent.envs.relabel`).
 
 Files are always read with ``allow_pickle=False``. Anything that does not fit the layout
-raises :class:`DatasetError` naming the file and what is wrong: nothing is skipped.
+raises :class:`DatasetError` naming the file and what is wrong: nothing is skipped. A
+non-finite value is such an error; a finite one beyond :data:`OUTLIER_MAGNITUDE` (no state
+of the 19 tasks comes near it) is loaded with a warning that names the file, the key and the row.
 """
 
 import datetime
 import os
 import re
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "EPISODE_KEYS",
+    "OUTLIER_MAGNITUDE",
     "DatasetError",
     "DatasetNotFoundError",
     "Episode",
@@ -37,6 +41,10 @@ __all__ = [
 ]
 
 EPISODE_KEYS = ("observation", "action", "reward", "discount", "physics")
+
+#: Magnitude beyond which a finite observation, action or physics entry is an outlier: one
+#: such entry is enough to make a model's losses overflow.
+OUTLIER_MAGNITUDE = 1e6
 
 # Our domain names that ExoRL spells differently.
 _EXORL_DOMAINS = {"pointmass_maze": "point_mass_maze"}
@@ -296,8 +304,14 @@ def load_transitions(
 
     parts: dict[str, list[np.ndarray]] = {field: [] for field in Transitions.__dataclass_fields__}
     widths: tuple[int, ...] | None = None
+    outliers: list[str] = []
     for file in files:
         episode = read_episode(file)
+        for key in ("observation", "action", "physics"):
+            big = (np.abs(getattr(episode, key)) > OUTLIER_MAGNITUDE).any(axis=1)
+            if big.any():
+                more = f" (and {int(big.sum()) - 1} more)" if big.sum() > 1 else ""
+                outliers.append(f"{file.name}: '{key}' row {int(np.argmax(big))}{more}")
         episode_widths = (episode.observation.shape[1], episode.action.shape[1], episode.physics.shape[1])
         if widths is None:
             widths, first = episode_widths, file
@@ -312,4 +326,10 @@ def load_transitions(
         parts["discount"].append(episode.discount[1:])
         parts["physics"].append(episode.physics[:-1])
         parts["next_physics"].append(episode.physics[1:])
+    if outliers:
+        warnings.warn(
+            f"{directory}: entries beyond {OUTLIER_MAGNITUDE:g} in magnitude, likely broken data that can make "
+            f"training diverge, in {len(outliers)} place(s): {'; '.join(outliers[:5])}",
+            stacklevel=2,
+        )
     return Transitions(**{field: np.concatenate(arrays) for field, arrays in parts.items()})

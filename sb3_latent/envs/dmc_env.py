@@ -11,7 +11,7 @@ from gymnasium.utils import EzPickle
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0
 from shimmy.utils.dm_env import dm_env_step2gym_step
 
-from sb3_latent.envs.suite import make_physics_env
+from sb3_latent.envs.suite import check_action, make_physics_env
 
 
 def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
@@ -109,8 +109,9 @@ class DMCTaskEnv(DmControlCompatibilityV0):
         """
         Apply one action.
 
-        :param action: shape ``[action_dim]``, in [-1, 1]
+        :param action: shape ``[action_dim]``, in [-1, 1]; a non-finite entry is a ``ValueError``
         :return: observation, reward, terminated (always False), truncated, info
         """
+        action = check_action(action, self.action_space.shape)
         obs, reward, terminated, truncated, info = dm_env_step2gym_step(self._env.step(action))
         return flatten_observation(obs), float(reward), terminated, truncated, info

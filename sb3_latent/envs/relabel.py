@@ -26,6 +26,7 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
     :param physics_states: ``physics.get_state()`` rows, shape ``[N, state_size]``
     :param actions: the actions, shape ``[N, action_dim]``
     :return: rewards, shape ``[N]``, float64
+    :raises ValueError: for a shape that does not fit the task, or a non-finite entry
     """
     domain, task = parse_env_id(env_id)
     env = _scoring_env(env_id)
@@ -41,6 +42,11 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
             f"{env_id}: expected actions of shape [{len(physics_states)}, {action_dim}] (one per state), "
             f"got shape {actions.shape}"
         )
+    for name, array in (("physics_states", physics_states), ("actions", actions)):
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise ValueError(f"{env_id}: {name} holds non-finite entries in {int(bad.sum())} rows (the first: row {first})")
     if domain == "pointmass_maze":
         return env.task.reward_fn(physics_states[:, :2], physics_states[:, 2:4], actions)
     physics, task_obj = env.physics, env.task

@@ -180,7 +180,25 @@ def check_state(state: np.ndarray, size: int) -> np.ndarray:
     state = np.asarray(state, dtype=np.float64)
     if state.shape != (size,):
         raise ValueError(f"Expected a physics state of shape ({size},), got shape {state.shape}")
+    if not np.isfinite(state).all():
+        raise ValueError(f"physics state holds non-finite entries, at indices {np.flatnonzero(~np.isfinite(state)).tolist()}")
     return state
+
+
+def check_action(action: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """
+    Validate an env action (one, or a batch of them).
+
+    :param action: the action
+    :param shape: the expected shape
+    :return: the action as a float64 array
+    """
+    action = np.asarray(action, dtype=np.float64)
+    if action.shape != shape:
+        raise ValueError(f"action has shape {action.shape}, expected {shape}")
+    if not np.isfinite(action).all():
+        raise ValueError(f"action holds non-finite entries, at indices {np.argwhere(~np.isfinite(action)).tolist()}")
+    return action
 
 
 def _stock(loader, random) -> tuple[mujoco.Physics, control.Task, float]:

@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sb3_latent.envs.dmc_env import flatten_observation
-from sb3_latent.envs.suite import EPISODE_STEPS, check_state, make_physics_env
+from sb3_latent.envs.suite import EPISODE_STEPS, check_action, check_state, make_physics_env
 
 
 class DMCVectorEnv(VectorEnv):
@@ -109,19 +109,19 @@ class DMCVectorEnv(VectorEnv):
                 raise ValueError(
                     f"Expected physics states of shape ({self.num_envs}, {self.state_size}), got shape {states.shape}"
                 )
-            obs = [self._reset_one(i, check_state(row, self.state_size)) for i, row in enumerate(states)]
+            rows = [check_state(row, self.state_size) for row in states]  # every row checked before any copy resets
+            obs = [self._reset_one(i, row) for i, row in enumerate(rows)]
         return np.stack(obs), {}
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """
         Step every copy (copies whose episode ended last step are reset instead).
 
-        :param actions: shape ``[num_envs, action_dim]``, in [-1, 1]
+        :param actions: shape ``[num_envs, action_dim]``, in [-1, 1]; a non-finite entry is a
+            ``ValueError`` (also in a copy that restarts, whose action is otherwise ignored)
         :return: observations, rewards, terminations (all False), truncations, an (empty) info dict
         """
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != self.action_space.shape:
-            raise ValueError(f"Expected actions of shape {self.action_space.shape}, got shape {actions.shape}")
+        actions = check_action(actions, self.action_space.shape)
         restarting = self._needs_reset.copy()
         if self.domain == "pointmass_maze":
             obs, rewards = self._step_pointmass(actions, restarting)
