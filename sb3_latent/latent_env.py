@@ -14,6 +14,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, TimeLimit
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_latent.bfm.base import BaseBFM, load_bfm
 from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, pretrained_path
@@ -24,6 +26,24 @@ from sb3_latent.envs import DMCTaskEnv, env_id, parse_env_id
 def latent_env_id(domain: str, task: str) -> str:
     """The id of a task's latent env, e.g. ``sb3_latent/pointmass_maze-reach_top_left-latent-v0``."""
     return env_id(domain, task).removesuffix("-v0") + "-latent-v0"
+
+
+#: Wrappers that change no observation, reward or action (they end episodes, check the API or
+#: record statistics). An algorithm that bypasses an env's wrappers refuses any other.
+NEUTRAL_WRAPPERS: tuple[type[gym.Wrapper], ...] = (
+    TimeLimit, OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, Monitor
+)
+
+
+def changing_wrappers(env: gym.Env) -> list[str]:
+    """The class names of the wrappers around ``env``, outermost first, that are not
+    :data:`NEUTRAL_WRAPPERS`: those that may change its observations, rewards or actions."""
+    names = []
+    while isinstance(env, gym.Wrapper):
+        if not isinstance(env, NEUTRAL_WRAPPERS):
+            names.append(type(env).__name__)
+        env = env.env
+    return names
 
 
 def _task_env_id(task_env: gym.Env) -> str:

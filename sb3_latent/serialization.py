@@ -189,22 +189,36 @@ def decode(value: Any) -> Any:
 
 
 def _read_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
-    """The ``data`` JSON of an SB3 zip, without deserialising anything."""
-    if isinstance(path, io.BufferedIOBase):
-        position = path.tell()
+    """The ``data`` JSON of an SB3 zip, without deserialising anything; a file that is no
+    such zip (truncated, another kind of file, no ``data`` entry) is a ``ValueError`` naming it."""
+    position = path.tell() if isinstance(path, io.BufferedIOBase) else None
+    if not isinstance(path, io.BufferedIOBase):
+        path = pathlib.Path(path)
+        if not path.exists() and pathlib.Path(f"{path}.zip").exists():  # as SB3 does: "model" means "model.zip"
+            path = pathlib.Path(f"{path}.zip")
+    try:
         with zipfile.ZipFile(path) as archive:
-            text = archive.read("data").decode()
-        path.seek(position)
-        return json.loads(text)
-    path = pathlib.Path(path)
-    if not path.exists() and pathlib.Path(f"{path}.zip").exists():  # as SB3 does: "model" means "model.zip"
-        path = pathlib.Path(f"{path}.zip")
-    with zipfile.ZipFile(path) as archive:
-        return json.loads(archive.read("data").decode())
+            data = json.loads(archive.read("data").decode())
+    except (zipfile.BadZipFile, KeyError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not a model zip saved by this package (truncated, or another file): {error!r}") from error
+    if position is not None:
+        path.seek(position)  # type: ignore[union-attr]
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: its 'data' entry is not a JSON object")
+    return data
+
+
+def check_finite_policy(model: Any, where: str) -> None:
+    """Raise a ``ValueError`` naming the first floating-point tensor of ``model.policy`` that
+    holds a NaN or an infinity; ``where`` says which file it was to be saved to or loaded from."""
+    for name, tensor in model.policy.state_dict().items():
+        if tensor.is_floating_point() and not bool(tensor.isfinite().all()):
+            raise ValueError(f"{where}: policy tensor {name!r} holds non-finite values (NaN or inf)")
 
 
 class PickleFreeSaveMixin:
-    """``save`` / ``load`` of an SB3 algorithm without pickles in ``data`` (see the module docstring)."""
+    """``save`` / ``load`` of an SB3 algorithm without pickles in ``data`` (see the module
+    docstring). A policy with a non-finite weight is neither saved nor loaded."""
 
     def _excluded_save_params(self) -> list[str]:
         # Rebuilt from learning_rate by _setup_model on load.
@@ -221,6 +235,7 @@ class PickleFreeSaveMixin:
         for key, value in encoded.items():
             if not _is_json(value):  # SB3 would pickle it: never
                 raise ValueError(f"{key}: cannot save {value!r} without pickle")
+        check_finite_policy(self, f"{path} (not saved: an earlier file there is kept)")
         try:
             vars(self).update(encoded)
             super().save(path, exclude=exclude, include=include)  # type: ignore[misc]
@@ -251,7 +266,13 @@ class PickleFreeSaveMixin:
                 f"{path}: saved with the policy {_class_path(policy_class)}, which {cls.__name__} does not use "
                 f"({', '.join(_class_path(p) for p in policies)}): load it with the algorithm that saved it"
             )
-        return super().load(path, env=env, device=device, custom_objects={**rebuilt, **custom_objects}, **kwargs)  # type: ignore[misc]
+        try:
+            custom_objects = {**rebuilt, **custom_objects}
+            model = super().load(path, env=env, device=device, custom_objects=custom_objects, **kwargs)  # type: ignore[misc]
+        except (zipfile.BadZipFile, EOFError) as error:  # a damaged entry inside a readable zip
+            raise ValueError(f"{path}: a damaged entry in the zip ({error!r})") from error
+        check_finite_policy(model, str(path))
+        return model
 
 
 #: The arrays of an SB3 ReplayBuffer that hold its transitions.

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import math
+import numbers
 import sys
 import time
 import warnings
@@ -17,12 +20,13 @@ from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecMonitor
 
 from sb3_latent.arguments import check_argument_types
 from sb3_latent.bfm.base import BaseBFM, checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
-from sb3_latent.latent_env import BFMLatentEnv
+from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
 from sb3_latent.lola.policies import LatentGaussianPolicy
 from sb3_latent.serialization import PickleFreeSaveMixin
 
@@ -30,6 +34,13 @@ SelfLoLA = TypeVar("SelfLoLA", bound="LoLA")
 
 #: Task-env constructor arguments that do not describe the task (not passed to the rollout envs).
 _NON_TASK_KWARGS = ("domain", "task", "render_mode", "render_kwargs")
+
+
+def check_discount(gamma: Any, name: str) -> float:
+    """``gamma`` if it is a discount in (0, 1], else a ``ValueError`` naming it as ``name``."""
+    if not (isinstance(gamma, numbers.Real) and not isinstance(gamma, bool) and 0 < gamma <= 1):  # NaN fails the comparison
+        raise ValueError(f"{name} must be a discount in (0, 1], got {gamma!r}")
+    return float(gamma)
 
 
 def rloo_advantages(returns: th.Tensor) -> th.Tensor:
@@ -169,9 +180,12 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     come from an ``EvalCallback``. Callbacks' ``on_step`` is called once per env step.
 
     :param policy: ``"BFMPolicy"`` (:class:`LatentGaussianPolicy`) or a subclass of it.
-    :param env: a :class:`~sb3_latent.latent_env.BFMLatentEnv`, its id, or a VecEnv of such envs
-        (only the first is read: LoLA steps its own batch of task envs).
-    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule. The
+    :param env: a :class:`~sb3_latent.latent_env.BFMLatentEnv`, its id, or a ``DummyVecEnv`` of
+        such envs (only the first is read: LoLA steps its own batch of task envs, built from the
+        task id). Since those rollouts bypass the env's wrappers, a latent env (or its task env)
+        wrapped in anything but :data:`~sb3_latent.latent_env.NEUTRAL_WRAPPERS`, or a VecEnv
+        wrapper other than ``VecMonitor``, is refused: a reward or observation change would have no effect.
+    :param learning_rate: step size of mu (paper sweep: 0.05, 0.1), or a schedule; finite and > 0. The
         defaults of ``learning_rate``, ``lookahead_horizon`` and ``reset_prob`` won a sweep over
         the 7 pointmass tasks on the shipped FB (``benchmarks/lola_sweep.sh``,
         ``benchmarks/results/lola_sweep/``).
@@ -180,7 +194,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     :param lookahead_horizon: rollout length n (paper sweep: 50, 100, 250).
     :param reset_prob: probability p that a start state is a fresh start of the task rather
         than a visited state (paper sweep: 0, 0.2, 0.5).
-    :param gamma: discount; ``None`` uses the BFM's (that of its successor features).
+    :param gamma: discount in (0, 1]; ``None`` uses the BFM's (that of its successor features).
     :param bootstrap: add the BFM's value of the last state (``False``: the no-R ablation).
     :param z_init: ``"zero_shot"`` (mu = z_r) or ``"random"`` (a latent from the BFM's prior: the no-I ablation).
     :param buffer_size: visited states kept for nu.
@@ -249,6 +263,11 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             raise ValueError(f"reset_prob must be in [0, 1], got {reset_prob}")
         if z_init not in ("zero_shot", "random"):
             raise ValueError(f"z_init must be 'zero_shot' or 'random', got {z_init!r}")
+        if gamma is not None:
+            check_discount(gamma, "gamma")
+        initial_rate = learning_rate(1.0) if callable(learning_rate) else learning_rate
+        if not (isinstance(initial_rate, numbers.Real) and math.isfinite(initial_rate) and initial_rate > 0):
+            raise ValueError(f"learning_rate must be finite and > 0 (or a schedule starting so), got {initial_rate!r}")
         self.n_trajectories = n_trajectories
         self.n_latents_per_state = n_latents_per_state
         self.lookahead_horizon = lookahead_horizon
@@ -258,6 +277,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         self.z_init = z_init
         self.buffer_size = buffer_size
         self.skipped_updates = 0
+        self._skipped_in_a_row = 0
         #: SHA-256 of the BFM's weights (saved with the model, checked against the env's BFM on load).
         self.bfm_fingerprint: str | None = None
         self._task: _Task | None = None
@@ -277,10 +297,25 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
 
     def _latent_env(self, env: GymEnv) -> BFMLatentEnv:
         """The BFMLatentEnv behind ``env`` (a VecEnv), checked against the BFM this model was
-        adapted on, if any: a latent z means nothing on another model's latent space."""
-        latent_env = env.get_attr("unwrapped", indices=0)[0]
+        adapted on, if any (a latent z means nothing on another model's latent space), and
+        refused if wrapped in what LoLA's own rollouts would bypass."""
+        wrappers = []
+        while isinstance(env, VecEnvWrapper):
+            if not isinstance(env, VecMonitor):
+                wrappers.append(type(env).__name__)
+            env = env.venv
+        if not isinstance(env, DummyVecEnv):
+            raise ValueError(f"LoLA reads its latent env in-process: pass it or a DummyVecEnv, not a {type(env).__name__}")
+        latent_env = env.envs[0].unwrapped
         if not isinstance(latent_env, BFMLatentEnv):
             raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
+        wrappers += changing_wrappers(env.envs[0]) + changing_wrappers(latent_env.task_env)
+        if wrappers:
+            raise ValueError(
+                f"LoLA rolls out its own batch of {latent_env.task_id} envs, built from the id: the wrappers {wrappers} "
+                "(around the latent env, its task env or the VecEnv) would have no effect on them. Remove them; "
+                "ReLA and the TD3 baselines step a wrapped task env as it is"
+            )
         self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, latent_env.bfm_path or type(latent_env.bfm).__name__)
         return latent_env
 
@@ -304,12 +339,12 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             ) from error
         if not restored:
             raise ValueError(f"{latent_env.task_id}: reset(options={{'state': s}}) does not restore the state s exactly")
-        bfm = latent_env.bfm
+        bfm, source = latent_env.bfm, latent_env.bfm_path or type(latent_env.bfm).__name__
         self._task = _Task(
             bfm=bfm,
             w_r=th.as_tensor(latent_env.w_r, device=bfm.device),
             z_r=th.as_tensor(latent_env.z_r, device=self.device),
-            gamma=bfm.config.discount if self.gamma is None else self.gamma,
+            gamma=check_discount(bfm.config.discount, f"config.discount of {source}") if self.gamma is None else self.gamma,
             act=batched_policy(bfm, self.n_trajectories),
             rollout_env=rollout_env,
             visited=VisitedStates(self.buffer_size, states.shape[1]),
@@ -391,8 +426,10 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     def update_from_returns(self, latents: th.Tensor, returns: th.Tensor) -> bool:
         """One gradient step of the Gaussian on the RLOO estimate, then mu back to the sphere.
 
-        A non-finite return or gradient skips the step (mu and sigma keep their values) and
-        counts it in ``skipped_updates``.
+        A non-finite return or gradient skips the step, and a step that makes mu or sigma
+        non-finite is rolled back (parameters and optimiser state): mu and sigma keep their
+        values, and the update is counted in ``skipped_updates`` (a warning after
+        :attr:`warn_after_skips` in a row).
 
         :param latents: ``[m, k, d]`` raw latents drawn from the policy.
         :param returns: ``[m, k]`` their returns.
@@ -401,8 +438,8 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         policy = self.policy
         grad_mean, grad_log_std = rloo_gradient(returns, latents, policy.mu.detach(), policy.log_std.detach())
         if not (th.isfinite(returns).all() and th.isfinite(grad_mean).all() and th.isfinite(grad_log_std).all()):
-            self.skipped_updates += 1
-            return False
+            return self._skip_update("a return or the gradient is not finite")
+        before = (policy.mu.detach().clone(), policy.log_std.detach().clone(), copy.deepcopy(policy.optimizer.state_dict()))
         policy.optimizer.zero_grad()
         policy.mu.grad = -grad_mean
         if policy.learn_std:
@@ -410,7 +447,28 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         policy.optimizer.step()
         with th.no_grad():
             policy.mu.copy_(project_to_sphere(policy.mu))
+            if not (th.isfinite(policy.mu).all() and th.isfinite(policy.log_std).all()):
+                policy.mu.copy_(before[0])
+                policy.log_std.copy_(before[1])
+                policy.optimizer.load_state_dict(before[2])
+                return self._skip_update("the step made mu or sigma non-finite (rolled back)")
+        self._skipped_in_a_row = 0
         return True
+
+    #: Updates skipped in a row after which a warning is issued (besides ``lola/skipped_updates``).
+    warn_after_skips = 10
+
+    def _skip_update(self, why: str) -> bool:
+        """Count a skipped update (``why``: its cause); warn when :attr:`warn_after_skips` were skipped in a row."""
+        self.skipped_updates += 1
+        self._skipped_in_a_row += 1
+        if self._skipped_in_a_row == self.warn_after_skips:
+            warnings.warn(
+                f"LoLA: the last {self._skipped_in_a_row} updates were skipped ({why}): mu has not moved; "
+                f"check learning_rate ({self.lr_schedule(self._current_progress_remaining)}), gamma and the env's rewards",
+                stacklevel=3,
+            )
+        return False
 
     def _do_one_update(self, callback: BaseCallback) -> bool:
         """Sample, roll out and step once (Algorithm "LoLA", one gradient step); ``False`` when a callback stopped training."""

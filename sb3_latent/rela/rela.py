@@ -11,6 +11,12 @@ Accepted ``env`` arguments:
 - a :class:`~sb3_latent.latent_env.BFMLatentEnv` (or a latent id ``...-latent-v0``): ReLA
   unwraps its task env and takes its BFM and its z_r / w_r (``bfm`` must then be ``None`` or
   that same model). The latent env's own ``action_noise`` is not used: pass ``action_noise``.
+  The task env is stepped with its own wrappers; wrappers around the latent env, which
+  would be bypassed, are refused unless they change nothing
+  (:data:`~sb3_latent.latent_env.NEUTRAL_WRAPPERS`).
+
+A transition with a non-finite observation, action or reward is not stored in the replay
+buffer (a warning, and the count ``train/nonfinite_dropped_transitions``).
 
 Saving: the zip holds the latent z (or the actor copy), the critics, z_r, w_r, the path (or
 shipped name) of the BFM checkpoint and a SHA-256 fingerprint of its weights -- not the BFM's
@@ -24,6 +30,7 @@ from __future__ import annotations
 import io
 import os
 import pathlib
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -43,7 +50,7 @@ from sb3_latent.bfm.nn import project_to_cap
 from sb3_latent.bfm.pretrained import bfm_folder, default_pretrained_name, load_pretrained
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs.suite import parse_env_id
-from sb3_latent.latent_env import BFMLatentEnv
+from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
 from sb3_latent.rela.buffers import BaseValueReplayBuffer
 from sb3_latent.rela.policies import ResidualLatentPolicy, bfm_actor_kwargs
 from sb3_latent.serialization import PickleFreeSaveMixin, load_replay_buffer, save_replay_buffer
@@ -79,6 +86,12 @@ def split_env(env: GymEnv | str | None) -> tuple[GymEnv | str | None, BaseBFM | 
     latent = _find_latent_env(env)
     if latent is None:
         return env, None, None
+    wrappers = changing_wrappers(env)
+    if wrappers:
+        raise ValueError(
+            f"the latent env is wrapped in {wrappers}: ReLA and the TD3 baselines step its task env, which would bypass them; "
+            "wrap the task env instead (e.g. BFMLatentEnv(wrapper(gym.make(task_id))))"
+        )
     return latent.task_env, latent.bfm, latent
 
 
@@ -126,6 +139,8 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         if latent is not None:
             self.bfm_source = latent.bfm_path
         self.z_init, self.warm_start_steps = z_init, warm_start_steps
+        #: Steps not stored in the replay buffer for a non-finite observation, action or reward.
+        self.nonfinite_dropped_transitions = 0
         self._zero_shot: tuple[th.Tensor, th.Tensor] | None = None
         if env is None:
             return
@@ -198,8 +213,36 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         warm start that policy is the frozen initial one (pi_{z_r})."""
         return super()._sample_action(0, action_noise, n_envs)  # type: ignore[misc]
 
+    def _store_transition(
+        self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray, dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's, except that a step whose observations, actions or rewards are not all finite
+        is not stored (one non-finite reward would skip the critic step of every batch that
+        samples it): it is counted and warned about."""
+        normalizer = self._vec_normalize_env  # type: ignore[attr-defined]
+        if normalizer is not None:
+            arrays = [self._last_original_obs, normalizer.get_original_obs(), normalizer.get_original_reward()]
+        else:
+            arrays = [self._last_obs, new_obs, reward]
+        arrays += [buffer_action, *(info.get("terminal_observation") for info in infos)]
+        if all(np.isfinite(np.asarray(array, dtype=np.float64)).all() for array in arrays if array is not None):
+            super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
+            return
+        self.nonfinite_dropped_transitions += 1
+        warnings.warn(
+            f"{type(self).__name__}: a step with a non-finite observation, action or reward (rewards "
+            f"{np.asarray(reward).tolist()}) is not stored in the replay buffer ({self.nonfinite_dropped_transitions} so far)",
+            stacklevel=2,
+        )
+        self._last_obs = new_obs  # what SB3's _store_transition leaves behind, without the transition
+        if normalizer is not None:
+            self._last_original_obs = normalizer.get_original_obs()
+
     def _record_adaptation(self) -> None:
-        """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r) and ``adaptation/z_norm``."""
+        """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r), ``adaptation/z_norm``
+        and ``train/nonfinite_dropped_transitions``."""
+        self.logger.record("train/nonfinite_dropped_transitions", self.nonfinite_dropped_transitions)
         z, z_r = self.policy.actor.z.detach(), self.policy.z_r
         self.logger.record("adaptation/cos_sim_zr", F.cosine_similarity(z, z_r, dim=0).item())  # type: ignore[attr-defined]
         self.logger.record("adaptation/z_norm", z.norm().item())  # type: ignore[attr-defined]
@@ -275,7 +318,8 @@ class ReLA(BFMAdaptationMixin, TD3):
     (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
-    ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good value.
+    ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good
+    value, and no actor step follows a skipped critic step.
 
     :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.rela.policies.ResidualLatentPolicy`).
     :param env: the task env (or id, or VecEnv), or a BFMLatentEnv / latent id (see the module docstring).
@@ -503,10 +547,11 @@ class ReLA(BFMAdaptationMixin, TD3):
                 current_q = tuple(base_q + q for q in current_q)
             critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
-            if self._optimizer_step("critic", self.critic.optimizer, critic_loss):
+            critic_stepped = self._optimizer_step("critic", self.critic.optimizer, critic_loss)
+            if critic_stepped:
                 critic_losses.append(critic_loss.item())
 
-            if actor_step:
+            if actor_step and critic_stepped:  # never move z on a critic that could not learn from this batch
                 # The actor's backward only needs d/da: no gradient for the critic's weights.
                 for param in policy.critic_parameters:
                     param.requires_grad_(False)
