@@ -30,6 +30,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from sb3_latent.cli import ArgumentParser, run_cli
+
 PROLOGUE = r"""
 import sys, time, pathlib, torch
 sys.path.insert(0, sys.argv[1])
@@ -94,7 +96,7 @@ def run_pair(workload: str, base: Path, new: Path, cores: tuple[int, int]) -> di
 
 
 def main(argv: list[str] | None = None) -> float:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--base", required=True, help="root of the checkout to compare against")
     parser.add_argument("--new", default=".", help="root of the checkout being measured")
     parser.add_argument("--workload", choices=sorted(WORKLOADS), required=True)
@@ -121,4 +123,4 @@ def main(argv: list[str] | None = None) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

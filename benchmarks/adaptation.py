@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_latent.cli import ArgumentParser, run_cli
+
 PRESETS = {
     # Sized so that LoLA over the 7 pointmass tasks x 3 seeds runs in well under an hour here.
     "cpu": {"episodes": 20, "eval_every": 2, "eval_episodes": 10, "seeds": 3},
@@ -528,7 +530,7 @@ def parse_sweep(items: list[str]) -> list[tuple[tuple[str, Any], ...]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     parser.add_argument("--algos", default="lola")
     parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model name or a checkpoint folder")
@@ -566,4 +568,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -7,7 +7,6 @@ coverage, room shares, wall time) and one ``coverage_<explorer>.png`` per explor
     python benchmarks/coverage.py --episodes 50
 """
 
-import argparse
 import shlex
 import sys
 import tempfile
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import torch as th
 
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.collect import CollectConfig, collect
 from sb3_latent.data.coverage import coverage_report, plot_positions, positions
 from sb3_latent.data.exorl import load_transitions
@@ -29,12 +29,12 @@ VARIANTS = [
 ]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=50, help="episodes of 1000 steps per explorer")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     th.set_num_threads(1)
 
     rows = []
@@ -83,4 +83,4 @@ Command: `{command}`
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

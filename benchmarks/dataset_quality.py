@@ -15,7 +15,6 @@ The folders are ``<data>/<exorl domain>/<explorer>/buffer`` as written by
 
 from __future__ import annotations
 
-import argparse
 import shlex
 import sys
 import time
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.exorl import buffer_dir, load_transitions
 from sb3_latent.envs import TASKS, env_id, relabel
 
@@ -58,7 +58,7 @@ def dataset_rewards(folder: Path, domain: str, rows: int, seed: int) -> tuple[di
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path("data"), help="dataset root (default: data)")
     parser.add_argument("--explorer", default="rnd", help="dataset folder name of the data to rate (default: rnd)")
     parser.add_argument("--baseline", default="random", help="dataset folder name of the baseline (default: random)")
@@ -107,4 +107,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

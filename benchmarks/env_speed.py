@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_latent  # noqa: F401  (registers the ids)
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id
 
 # One representative task per domain: every task of a domain shares its physics.
@@ -61,11 +62,11 @@ def batched_rate(id: str, num_envs: int, steps: int, rng: np.random.Generator) -
     return rate
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1000, help="env steps per measurement")
     parser.add_argument("--domains", nargs="+", default=list(TASKS), choices=list(TASKS))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
     header = ["domain", "single", "restore+step"] + [f"batched n={n}" for n in _BATCH_SIZES]
     print(f"env steps/s, {args.steps} steps per cell")
@@ -78,4 +79,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

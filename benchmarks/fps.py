@@ -36,6 +36,7 @@ from sb3_latent import BFMLatentEnv, LoLA, ReLA
 from sb3_latent.baselines import TD3Init
 from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, load_bfm
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.explorers import HoldExplorer
 from sb3_latent.envs.suite import parse_env_id
 
@@ -171,7 +172,7 @@ def parse_steps(items: list[str]) -> dict[str, int]:
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=DEFAULT_ENV, help="task id")
     parser.add_argument("--bfm", default=None, help="BFM checkpoint folder (default: the shipped model, else an untrained cpu-preset FB)")
     parser.add_argument("--steps", nargs="*", default=[], metavar="KEY=N", help=f"env steps per row, defaults {DEFAULT_STEPS}")
@@ -273,4 +274,4 @@ def main(argv: list[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

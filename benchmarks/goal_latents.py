@@ -29,6 +29,7 @@ import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent.bfm import FBModel, infer_task_z, load_bfm
 from sb3_latent.bfm.pretrained import bfm_folder
 from sb3_latent.bfm.zero_shot import evaluate_latents
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id, relabel
 
 
@@ -56,7 +57,7 @@ def goal_rows(bfm: FBModel, domain: str, tasks: list[str], n_goals: int) -> list
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model's name or an FB checkpoint folder")
     parser.add_argument("--goals", type=int, default=10, help="goal states (and episodes) per task")
     parser.add_argument("--tasks", default=None, help="comma-separated reach tasks (default: every reach task of the domain)")
@@ -104,4 +105,4 @@ def main(argv: list[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -29,6 +29,7 @@ import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent.bfm import infer_task_z, load_bfm
 from sb3_latent.bfm.pretrained import bfm_folder
 from sb3_latent.bfm.zero_shot import evaluate_latents
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id
 
 
@@ -59,7 +60,7 @@ def landscape_rows(bfm, domain: str, tasks: list[str], sigmas: list[float], n_la
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model name or a checkpoint folder")
     parser.add_argument("--domain", default="pointmass_maze")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all of the domain)")
@@ -110,4 +111,4 @@ def main(argv: list[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

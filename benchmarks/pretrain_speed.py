@@ -31,7 +31,6 @@ quartiles and range.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import io
@@ -50,6 +49,7 @@ import torch
 from sb3_latent.bfm import OfflineReplay
 from sb3_latent.bfm.fb import FBConfig
 from sb3_latent.bfm.train import MODELS
+from sb3_latent.cli import ArgumentParser, run_cli
 
 OBS_DIM, ACTION_DIM = 4, 2
 
@@ -254,8 +254,8 @@ def updates_per_second(
     return float(np.median(rates))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per window")
     parser.add_argument("--repeats", type=int, default=3, help="timed windows per row (the median is printed)")
@@ -263,7 +263,7 @@ def main() -> None:
     parser.add_argument("--skip-paper", action="store_true", help="leave out the (slow) paper presets")
     parser.add_argument("--profile", action="store_true", help="take one FB update at the comparison config apart instead (uses --threads only)")
     parser.add_argument("--reference", type=Path, default=None, help="a checkout holding the metamotivo package: time its FBAgent beside ours instead")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")
     if args.profile:
@@ -300,4 +300,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

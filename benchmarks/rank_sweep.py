@@ -10,13 +10,14 @@ Usage: ``python benchmarks/rank_sweep.py benchmarks/results/lola_sweep/runs.csv 
 
 from __future__ import annotations
 
-import argparse
 import csv
 import re
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+from sb3_latent.cli import ArgumentParser, run_cli
 
 LABEL = re.compile(r"^(?P<algo>[^\[]+)(\[(?P<overrides>.*)\])?$")
 
@@ -85,7 +86,7 @@ def rank_table(csv_path: Path, top: int | None = None) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs_csv", type=Path)
     parser.add_argument("--top", type=int, default=None, help="print only the best N variants")
     args = parser.parse_args(argv)
@@ -95,4 +96,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -19,7 +19,6 @@ and that table (as ``.md`` next to it).
 
 from __future__ import annotations
 
-import argparse
 import shlex
 import sys
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch  # noqa: E402
 import sb3_latent  # noqa: E402,F401  (registers the ids)
 from sb3_latent.bfm import load_bfm, task_reward_weights  # noqa: E402
 from sb3_latent.bfm.pretrained import bfm_folder  # noqa: E402
+from sb3_latent.cli import ArgumentParser, run_cli  # noqa: E402
 from sb3_latent.envs import env_id  # noqa: E402
 from sb3_latent.envs.pointmass import (  # noqa: E402
     JOINT_LIMIT,
@@ -72,7 +72,7 @@ def draw_walls(ax) -> None:
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model's name or a checkpoint folder")
     parser.add_argument("--grid", type=int, default=57, help="grid points per axis")
     parser.add_argument("--out", default="benchmarks/results/value_map.png")
@@ -113,4 +113,4 @@ def main(argv: list[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

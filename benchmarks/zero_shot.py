@@ -11,7 +11,6 @@ and a PNG next to the markdown file.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import platform
 import sys
@@ -25,6 +24,7 @@ import torch
 from sb3_latent.bfm import evaluate_latents, infer_task_z, load_bfm
 from sb3_latent.bfm.zero_shot import episode_returns
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id
 
 
@@ -64,14 +64,14 @@ def curve_table(curve_csv: Path, png: Path) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", default="pointmass_maze_fb", help="a shipped model name or a checkpoint folder")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--curve", type=Path, default=None, help="zero_shot.csv of the pretraining run")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
     path = PRETRAINED_DIR / args.model if (PRETRAINED_DIR / args.model).is_dir() else Path(args.model)
@@ -109,4 +109,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -1,8 +1,9 @@
 """What every command-line entry point of the package shares: bad input ends in one clear line.
 
-A CLI's module ends with ``run_cli(main)``. A bad argument, file or number then prints
-``<prog>: error: <message>`` on stderr and exits with status 2 (argparse's own status for
-a bad argument), instead of a traceback; ``--debug`` keeps the traceback. ``main`` itself,
+A CLI builds its parser with :class:`ArgumentParser` and its module ends with
+``run_cli(main)``. A bad argument, file or number then prints ``<prog>: error: <message>``
+on one line of stderr and exits with status 2 (argparse's own status for a bad argument),
+instead of a usage block or a traceback; ``--debug`` keeps the traceback. ``main`` itself,
 called from Python, raises as before.
 """
 
@@ -12,7 +13,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 #: What counts as bad input (a ``CheckpointError`` or ``DatasetError`` is a ``ValueError``; a
 #: ``FloatingPointError`` is a run stopped on non-finite numbers). Other exceptions are bugs:
@@ -65,10 +66,18 @@ def command_name() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "sb3_latent"
 
 
-def add_debug_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Show ``--debug`` (handled by :func:`run_cli`) in a parser's ``--help``."""
-    parser.add_argument(DEBUG_FLAG, action="store_true", help="on an error, show the traceback instead of one line")
-    return parser
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser as the package's commands use it: named after the running command
+    (:func:`command_name`), ``--debug`` (handled by :func:`run_cli`) listed in ``--help``, and a
+    bad argument reported on one line (argparse prints the whole usage first), exit status 2."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("prog", command_name())
+        super().__init__(*args, **kwargs)
+        self.add_argument(DEBUG_FLAG, action="store_true", help="on an error, show the traceback instead of one line")
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def int_at_least(low: int) -> Callable[[str], int]:

@@ -16,6 +16,8 @@ import optuna
 from stable_baselines3 import TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
+
 #: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``.
 ZOO_HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "zoo_hyperparams"
 
@@ -147,9 +149,14 @@ def _with_default_config(argv: list[str]) -> list[str]:
 
 def run_zoo_script(script: Callable[[], None], default_config: bool = True) -> None:
     """Run an rl-zoo3 entry point (``train``, with our default ``--conf-file``, or ``enjoy``)
-    with our additions."""
+    with our additions; bad input ends in one line and exit status 2 unless ``--debug`` is
+    given (:mod:`sb3_latent.cli`)."""
     register_zoo()
-    _check_env_kind(sys.argv[1:])
-    if default_config:
-        sys.argv = [sys.argv[0], *_with_default_config(sys.argv[1:])]
-    script()
+    argv, debug = split_debug_flag(sys.argv[1:])
+
+    def run() -> None:
+        _check_env_kind(argv)
+        sys.argv = [sys.argv[0], *(_with_default_config(argv) if default_config else argv)]
+        script()
+
+    exit_on_bad_input(run, command_name(), debug)

@@ -1,21 +1,17 @@
 """``python -m sb3_latent.bfm.export CHECKPOINT OUT``: export a training checkpoint for shipping
 (the frozen model and its inference buffer, without the trainer's state)."""
 
-import argparse
-
 from sb3_latent.bfm.pretrained import export_model
+from sb3_latent.cli import ArgumentParser, run_cli
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="a checkpoint folder, e.g. runs/fb/checkpoint")
     parser.add_argument("out", help="where to write the frozen model, e.g. sb3_latent/pretrained/pointmass_maze_fb")
     args = parser.parse_args(argv)
-    try:
-        print(f"exported to {export_model(args.checkpoint, args.out)}")
-    except ValueError as error:  # CheckpointError included: a clear message, no traceback
-        raise SystemExit(str(error)) from error
+    print(f"exported to {export_model(args.checkpoint, args.out)}")
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

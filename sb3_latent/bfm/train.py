@@ -47,7 +47,7 @@ from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
 from sb3_latent.bfm.psm import PSMModel, PSMTrainer
 from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer, NonFiniteTrainingError
 from sb3_latent.bfm.zero_shot import evaluate_latents, infer_task_z
-from sb3_latent.cli import add_debug_flag, int_at_least, run_cli
+from sb3_latent.cli import ArgumentParser, int_at_least, run_cli
 
 #: model name -> (frozen model class, trainer class)
 MODELS: dict[str, tuple[type[BaseBFM], type[BaseTrainer]]] = {
@@ -80,8 +80,8 @@ def parse_overrides(config_cls: type, pairs: list[str]) -> dict[str, Any]:
     return overrides
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", choices=sorted(MODELS), default="fb")
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--domain", required=True, help="task domain of the data, e.g. pointmass_maze")
@@ -119,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--max-episodes", type=int_at_least(1), default=None, help="read at most this many episodes per dataset folder"
     )
-    return add_debug_flag(parser)
+    return parser
 
 
 def load_dataset(folders: list[str], max_episodes: int | None, domain: str | None = None):

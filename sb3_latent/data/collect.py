@@ -16,7 +16,6 @@ collects only the missing ones, under new indices, never overwriting a file. A r
 steps 16 copies together and takes one TD3 (and RND) update per 16 transitions.
 """
 
-import argparse
 import dataclasses
 import time
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 import sb3_latent.envs
+from sb3_latent.cli import ArgumentParser, int_at_least, run_cli
 from sb3_latent.data.exorl import Episode, buffer_dir, episode_files, parse_episode_name, write_episode
 from sb3_latent.data.explorers import EXPLORERS, EpisodeRecorder, RNDExplorerConfig, make_explorer
 
@@ -185,20 +185,22 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
     :param argv: command line arguments; default ``sys.argv[1:]``
     :return: the collection's result
     """
-    parser = argparse.ArgumentParser(prog="python -m sb3_latent.data.collect", description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--domain", required=True, choices=sorted(sb3_latent.envs.TASKS))
     parser.add_argument("--explorer", required=True, choices=sorted(EXPLORERS))
-    parser.add_argument("--episodes", required=True, type=int, help="episodes the dataset should hold when done")
+    parser.add_argument("--episodes", required=True, type=int_at_least(0), help="episodes the dataset should hold when done")
     parser.add_argument("--out", required=True, type=Path, help="dataset root")
     parser.add_argument("--task", default=None, help="task whose (untrusted) reward is stored; default: the domain's first")
     parser.add_argument("--start", default=None, choices=["uniform"], help="pointmass_maze: start positions over the whole maze")
     parser.add_argument("--seed", default=0, type=int)
-    parser.add_argument("--episode-length", default=1000, type=int, help="steps per episode (default 1000)")
+    parser.add_argument("--episode-length", default=1000, type=int_at_least(1), help="steps per episode (default 1000)")
     parser.add_argument("--name", default=None, help="dataset directory name; default: the explorer's name (+ _uniform)")
-    parser.add_argument("--n-envs", default=1, type=int, help="rnd: env copies stepped as one batch (default 1)")
-    parser.add_argument("--train-freq", default=None, type=int, help="rnd: batch steps between updates (default: the explorer's, 2)")
-    parser.add_argument("--gradient-steps", default=None, type=int, help="rnd: gradient steps per update (default 1)")
-    parser.add_argument("--threads", default=1, type=int, help="torch threads (rnd's small networks are fastest on 1)")
+    parser.add_argument("--n-envs", default=1, type=int_at_least(1), help="rnd: env copies stepped as one batch (default 1)")
+    parser.add_argument(
+        "--train-freq", default=None, type=int_at_least(1), help="rnd: batch steps between updates (default: the explorer's, 2)"
+    )
+    parser.add_argument("--gradient-steps", default=None, type=int_at_least(1), help="rnd: gradient steps per update (default 1)")
+    parser.add_argument("--threads", default=1, type=int_at_least(1), help="torch threads (rnd's small networks are fastest on 1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
@@ -225,4 +227,4 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.exorl import Transitions
 from sb3_latent.envs.pointmass import ARENA_HALF_SIZE, ROOM_NAMES, WALL_HALF_LENGTH, WALL_HALF_THICKNESS, room_of
 
@@ -148,11 +149,9 @@ def plot_positions(
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_latent.data.coverage BUFFER_DIR [--png PATH]``: print a dataset's coverage."""
-    import argparse
-
     from sb3_latent.data.exorl import load_transitions
 
-    parser = argparse.ArgumentParser(description="Coverage of a pointmass-maze dataset (ExoRL layout).")
+    parser = ArgumentParser(description="Coverage of a pointmass-maze dataset (ExoRL layout).")
     parser.add_argument("dataset", help="a buffer folder of *.npz episodes")
     parser.add_argument("--png", default=None, help="also draw the visited positions here")
     args = parser.parse_args(argv)
@@ -165,4 +164,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)
