@@ -277,7 +277,7 @@ def test_nonfinite_step_is_skipped(bfm):
     assert all(torch.equal(a, b) for a, b in zip(critic, model.critic.parameters()))
     assert np.isfinite(model.z).all()
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 4
-    assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 4
+    assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 0  # no actor step follows a skipped critic step
 
 
 def test_nan_in_rewards_only_skips_the_critic(bfm):
