@@ -37,6 +37,7 @@ def exit_on_bad_input(run: Callable[[], Any], prog: str, debug: bool) -> Any:
     :param prog: the command's name, which starts the error line.
     :param debug: let exceptions through with their tracebacks.
     """
+    hint = ""
     try:
         return run()
     except SystemExit as error:
@@ -46,9 +47,9 @@ def exit_on_bad_input(run: Callable[[], Any], prog: str, debug: bool) -> Any:
     except BAD_INPUT_ERRORS as error:
         if debug:
             raise
-        message = str(error) or type(error).__name__
+        message, hint = str(error) or type(error).__name__, f" (add {DEBUG_FLAG} for the traceback)"
     first, *rest = message.strip().splitlines() or [""]
-    print(f"{prog}: error: {first}{' ...' if rest else ''} (add {DEBUG_FLAG} for the traceback)", file=sys.stderr)
+    print(f"{prog}: error: {first}{' ...' if rest else ''}{hint}", file=sys.stderr)
     raise SystemExit(2)
 
 
