@@ -72,8 +72,8 @@ def poison(buffer: Path, value: float, rows: slice) -> Path:
 
 
 def pretrain(dataset: Path, out: Path, steps: int, *extra: str) -> None:
-    train_main(["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(dataset), "--steps", str(steps), "--out", str(out),
-                "--checkpoint-every", "10", "--eval-tasks", "none", "--log-every", "10", *TINY_SET, *extra])
+    train_main(["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(dataset), "--steps", str(steps),
+                "--out", str(out), "--checkpoint-every", "10", "--eval-tasks", "none", "--log-every", "10", *TINY_SET, *extra])
 
 
 # -- 1. pretraining never saves a NaN model ------------------------------------------------
@@ -196,7 +196,8 @@ def test_property_any_non_finite_entry_raises_and_any_finite_one_steps(domain, b
     @given(data=st.data())
     def check(data):
         # A restore state near a start state (a far one can be a finite but unstable physics state).
-        state = start + np.asarray(data.draw(st.lists(st.floats(-0.01, 0.01), min_size=start.size, max_size=start.size))).reshape(start.shape)
+        shift = data.draw(st.lists(st.floats(-0.01, 0.01), min_size=start.size, max_size=start.size))
+        state = start + np.asarray(shift).reshape(start.shape)
         action = np.asarray(data.draw(st.lists(st.floats(-1, 1), min_size=int(np.prod(action_shape)),
                                                max_size=int(np.prod(action_shape)))), np.float32).reshape(action_shape)
         bad_state, bad_action = data.draw(st.booleans()), data.draw(st.booleans())
@@ -258,10 +259,11 @@ def test_rela_and_baselines_refuse_wrappers_around_a_latent_env_and_honour_the_t
 
 
 # -- 4. LoLA's hyperparameters -------------------------------------------------------------
-@pytest.mark.parametrize("kwargs, name", [({"gamma": float("nan")}, "gamma"), ({"gamma": 1.5}, "gamma"), ({"gamma": 0.0}, "gamma"),
-                                          ({"learning_rate": float("inf")}, "learning_rate"),
-                                          ({"learning_rate": -0.1}, "learning_rate"),
-                                          ({"learning_rate": lambda _: float("nan")}, "learning_rate")])
+@pytest.mark.parametrize("kwargs, name", [
+    ({"gamma": float("nan")}, "gamma"), ({"gamma": 1.5}, "gamma"), ({"gamma": 0.0}, "gamma"),
+    ({"learning_rate": float("inf")}, "learning_rate"), ({"learning_rate": -0.1}, "learning_rate"),
+    ({"learning_rate": lambda _: float("nan")}, "learning_rate"),
+])
 def test_lola_refuses_hyperparameters_that_break_it(kwargs, name, bfm_path):
     with pytest.raises(ValueError, match=name):
         LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm_path), seed=0, **LOLA_TINY, **kwargs)
@@ -362,7 +364,8 @@ def test_cli_errors_are_one_line_unless_debug(tmp_path, capsys):
 @pytest.mark.parametrize("module, argv", [
     ("sb3_latent.bfm.export", ["{tmp}/no_checkpoint", "{tmp}/out"]),
     ("sb3_latent.data.coverage", ["{tmp}/no_dataset"]),
-    ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "1", "--out", "{tmp}", "--start", "uniform"]),
+    ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "1", "--out", "{tmp}",
+                                 "--start", "uniform"]),
     ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "-1", "--out", "{tmp}"]),
 ])
 def test_package_clis_print_one_line_and_exit_2(module, argv, tmp_path, capsys):

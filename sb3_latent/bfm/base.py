@@ -374,7 +374,8 @@ class BaseBFM(nn.Module, abc.ABC):
         extra = {name: {k: v.detach().cpu().contiguous() for k, v in t.items()} for name, t in (extra_files or {}).items()}
         buffer = None
         if self.inference_buffer is not None:
-            buffer = {name: np.ascontiguousarray(getattr(self.inference_buffer, name)) for name in InferenceBuffer.field_names()}
+            fields = InferenceBuffer.field_names()
+            buffer = {name: np.ascontiguousarray(getattr(self.inference_buffer, name)) for name in fields}
         for name, tensors in ((WEIGHTS_FILE, state), (BUFFER_FILE, buffer or {}), *extra.items()):
             check_finite_tensors(tensors, f"{path / name} (not saved; what {path} held is kept)")
         path.parent.mkdir(parents=True, exist_ok=True)

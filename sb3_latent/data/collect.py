@@ -197,10 +197,14 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
     parser.add_argument("--name", default=None, help="dataset directory name; default: the explorer's name (+ _uniform)")
     parser.add_argument("--n-envs", default=1, type=int_at_least(1), help="rnd: env copies stepped as one batch (default 1)")
     parser.add_argument(
-        "--train-freq", default=None, type=int_at_least(1), help="rnd: batch steps between updates (default: the explorer's, 2)"
+        "--train-freq", default=None, type=int_at_least(1), help="rnd: batch steps between updates (explorer's default: 2)"
     )
-    parser.add_argument("--gradient-steps", default=None, type=int_at_least(1), help="rnd: gradient steps per update (default 1)")
-    parser.add_argument("--threads", default=1, type=int_at_least(1), help="torch threads (rnd's small networks are fastest on 1)")
+    parser.add_argument(
+        "--gradient-steps", type=int_at_least(1), default=None, help="rnd: gradient steps per update (default 1)"
+    )
+    parser.add_argument(
+        "--threads", default=1, type=int_at_least(1), help="torch threads (rnd's small networks are fastest on 1)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
