@@ -3,9 +3,10 @@
     python benchmarks/adaptation.py --preset cpu --algos lola,rela,td3_init,td3_warm_start
     python benchmarks/adaptation.py --preset cpu --ray                   # local Ray
     python benchmarks/adaptation.py --preset cpu --ray --address auto    # an existing cluster
+    python benchmarks/adaptation.py --gym-packages my_rewards --tasks my_task   # tasks of register_task
 
 For each (BFM, task, algorithm, seed): evaluate the zero-shot policy, adapt for ``episodes``
-episodes of env interaction (1000 env steps each; LoLA's lookahead rollouts count), and
+episodes of env interaction (an episode is 1000 env steps, 300 on HumEnv; LoLA's lookahead rollouts count), and
 every ``eval_every`` episodes evaluate the deterministic policy over ``eval_episodes``
 episodes. Each evaluation is one row of ``<out>/runs.csv`` (return, improvement over zero-shot
 in %, cosine of z to z_r where the algorithm has a latent). Finished runs are skipped when
@@ -13,7 +14,9 @@ the grid restarts. The aggregate (rliable IQM with 95% bootstrap intervals over 
 seeds), a markdown table and the plots land next to the CSV.
 
 Algorithms are built from ``zoo_hyperparams/<algo>.yml`` (the env's entry, else
-``default``), the same files as ``python -m sb3_latent.train``.
+``default``), the same files as ``python -m sb3_latent.train``. ``--gym-packages`` names modules that
+register tasks (:func:`sb3_latent.envs.register_task`), imported by the driver and by every run, as
+rl-zoo3's flag of that name.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import importlib
 import math
 import platform
 import re
@@ -43,6 +47,13 @@ FIELDS = [
     "zero_shot", "improvement_pct", "cos_sim_zr", "wall_s",
 ]
 EPISODE_STEPS = 1000
+
+
+def episode_steps(task: str) -> int:
+    """Env steps of one episode of the task env ``task`` (1000 for DMC, 300 for HumEnv)."""
+    from sb3_latent.envs import humenv
+
+    return humenv.EPISODE_STEPS if task.startswith(f"sb3_latent/{humenv.DOMAIN}-") else EPISODE_STEPS
 
 
 def searches_latents(model) -> bool:
@@ -179,11 +190,16 @@ def final_latent(model, env) -> np.ndarray | None:
     return np.asarray(model.z).reshape(-1)
 
 
-def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
+def run_one(spec: RunSpec, gym_packages: tuple[str, ...] = ()) -> tuple[list[dict[str, Any]], np.ndarray | None]:
     """Adapt and evaluate one (BFM, task, algorithm, seed): one row per evaluation point, and
-    the final latent (for the trajectory plot) where the algorithm has one."""
+    the final latent (for the trajectory plot) where the algorithm has one.
+
+    :param gym_packages: modules to import first (those registering the task, in a Ray worker)
+    """
     import torch
 
+    for module in gym_packages:
+        importlib.import_module(module)
     torch.set_num_threads(1)
     torch.set_float32_matmul_precision(spec.matmul_precision)
     start = time.time()
@@ -194,7 +210,7 @@ def run_one(spec: RunSpec) -> tuple[list[dict[str, Any]], np.ndarray | None]:
         # Learn up to the point's cumulative budget. An algorithm that steps in blocks (one LoLA
         # update is k x m x n env steps) may pass it by less than one block; the overshoot does
         # not accumulate, and ``env_steps`` records the true count.
-        remaining = episodes * EPISODE_STEPS - model.num_timesteps
+        remaining = episodes * episode_steps(spec.task) - model.num_timesteps
         if remaining > 0:
             model.learn(remaining, reset_num_timesteps=False)
         returns, cos = evaluate(model, env, spec.eval_episodes, seed=10_000 + spec.seed)
@@ -244,22 +260,25 @@ def append_rows(csv_path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
-def run_grid(specs: list[RunSpec], csv_path: Path, use_ray: bool = False, address: str | None = None) -> None:
+def run_grid(
+    specs: list[RunSpec], csv_path: Path, use_ray: bool = False, address: str | None = None, gym_packages: tuple[str, ...] = ()
+) -> None:
     """Run the unfinished specs, sequentially or as one Ray task each; rows are written to the
-    CSV as each run finishes, so a killed grid only redoes the runs in flight."""
+    CSV as each run finishes, so a killed grid only redoes the runs in flight. Each run imports
+    ``gym_packages`` first."""
     from tqdm import tqdm
 
     todo = [s for s in specs if s not in finished_runs(csv_path, specs)]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {csv_path}; running {len(todo)}")
     if not use_ray:
         for spec in tqdm(todo, desc="adaptation runs"):
-            save_result(csv_path, spec, run_one(spec))
+            save_result(csv_path, spec, run_one(spec, gym_packages))
         return
     import ray
 
     ray.init(address=address, ignore_reinit_error=True, include_dashboard=False)
     remote_run = ray.remote(num_cpus=1)(run_one)
-    pending = {remote_run.remote(spec): spec for spec in todo}
+    pending = {remote_run.remote(spec, gym_packages): spec for spec in todo}
     with tqdm(total=len(todo), desc="adaptation runs (ray)") as bar:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
@@ -319,7 +338,7 @@ def plot_curves(stats: dict[str, dict[int, tuple[float, float, float]]], ylabel:
         ax.plot(x, iqm, label=algo, marker=".")
         ax.fill_between(x, low, high, alpha=0.2)
     ax.axhline(0.0 if "improvement" in ylabel else 1.0, color="gray", lw=0.8, ls="--")
-    ax.set_xlabel("episodes of adaptation (1000 env steps each)")
+    ax.set_xlabel("episodes of adaptation")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -414,6 +433,7 @@ def write_report(csv_path: Path, command: str) -> Path:
     :data:`HAND_WRITTEN_MARKER` (which ends every report) in an existing report is kept; an
     existing report without the marker is renamed ``adaptation.earlier.md``, never overwritten."""
     from sb3_latent.bfm.train import unused_name
+    from sb3_latent.envs import parse_env_id
 
     all_rows = read_rows(csv_path)
     full, variants = split_variants(all_rows)
@@ -434,7 +454,8 @@ def write_report(csv_path: Path, command: str) -> Path:
         "",
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
-        "A point is labelled with its budget in episodes of 1000 env steps; an algorithm that learns in blocks (one LoLA update "
+        "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks "
+        "(one LoLA update "
         "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a multiple of "
         "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
         "of the command that ran it, which the CSV does not record.",
@@ -449,7 +470,7 @@ def write_report(csv_path: Path, command: str) -> Path:
         variant_rows = [r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)]
         variant_improvement = aggregate(variant_rows, "improvement_pct")
         plot_curves(variant_improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement_variants.png")
-        variant_tasks = sorted({task.split("-")[1] for task, _ in cells})
+        variant_tasks = sorted({parse_env_id(task)[1] for task, _ in cells})
         lines += ["", f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
                   "", "![variants](improvement_variants.png)", "", *improvement_lines(variant_rows, variant_improvement)]
     rows = all_rows
@@ -464,7 +485,8 @@ def write_report(csv_path: Path, command: str) -> Path:
             final = np.array([r["return_mean"] for r in cell if r["episodes"] == last])
             zero = np.array([r["return_mean"] for r in cell if r["episodes"] == 0])
             lines.append(
-                f"| {algo} | {task.split('-')[1]} | {len(final)} | {last} | {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
+                f"| {algo} | {parse_env_id(task)[1]} | {len(final)} | {last} "
+                f"| {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
                 f"| {final.mean():.1f} [{final.min():.1f}-{final.max():.1f}] |"
             )
     for algo in sorted({r["algo"] for r in rows}):
@@ -491,12 +513,12 @@ def write_report(csv_path: Path, command: str) -> Path:
 def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     """The grid's runs; ``args`` as :func:`main` completes them (budgets and seeds filled in from the preset)."""
     from sb3_latent.bfm.pretrained import pretrained_path
-    from sb3_latent.envs import TASKS, env_id
+    from sb3_latent.envs import env_id, task_names
 
     # A shipped model is keyed by its name (the CSV then resumes on any clone), a folder by its path.
     bfm = args.bfm if Path(args.bfm).is_dir() else pretrained_path(args.bfm).name
     domain = args.domain
-    tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else TASKS[domain])]
+    tasks = [env_id(domain, t) for t in (args.tasks.split(",") if args.tasks else task_names(domain))]
     seeds = range(args.seed_offset, args.seed_offset + args.seeds)
     return [
         RunSpec(
@@ -552,7 +574,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/adaptation_cpu"))
     parser.add_argument("--ray", action="store_true", help="one Ray task per run")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start Ray locally)")
+    parser.add_argument(
+        "--gym-packages", nargs="+", default=[], metavar="MODULE",
+        help="modules registering tasks (sb3_latent.envs.register_task), imported here and by every run",
+    )
     args = parser.parse_args(argv)
+    for module in args.gym_packages:
+        importlib.import_module(module)
     for flag in ("episodes", "eval_every", "eval_episodes", "seeds"):
         value = getattr(args, flag)
         if value is None:
@@ -563,7 +591,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--episodes {args.episodes} is not a multiple of --eval-every {args.eval_every}: the last evaluation would come before the budget ends")
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
-    run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address)
+    run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address, gym_packages=tuple(args.gym_packages))
     print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
 
 

@@ -1,4 +1,6 @@
-"""The 19 DMC evaluation tasks as Gymnasium envs, physics snapshot/restore and reward relabelling."""
+"""The 19 DMC evaluation tasks (and HumEnv's 54, when humenv is installed) as Gymnasium envs,
+physics snapshot/restore, reward relabelling, and tasks from a user's reward (:func:`register_task`,
+:func:`combine`)."""
 
 import warnings
 
@@ -8,9 +10,20 @@ with warnings.catch_warnings():
     # dm_control probes its GL backends on import; without a display GLFW warns although
     # nothing here renders (rendering users set MUJOCO_GL=egl or osmesa).
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
+    from sb3_latent.envs.custom import combine, register_task
     from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
     from sb3_latent.envs.relabel import relabel
-    from sb3_latent.envs.suite import EPISODE_STEPS, TASKS, all_env_ids, env_id, make_physics_env, parse_env_id
+    from sb3_latent.envs import humenv
+    from sb3_latent.envs.suite import (
+        EPISODE_STEPS,
+        TASKS,
+        all_env_ids,
+        env_id,
+        humenv_env_ids,
+        make_physics_env,
+        parse_env_id,
+        task_names,
+    )
     from sb3_latent.envs.vector import DMCVectorEnv
 
 __all__ = [
@@ -19,27 +32,41 @@ __all__ = [
     "DMCTaskEnv",
     "DMCVectorEnv",
     "all_env_ids",
+    "combine",
+    "humenv_env_ids",
     "env_id",
     "flatten_observation",
     "make_physics_env",
     "parse_env_id",
     "register_envs",
+    "register_task",
     "relabel",
+    "task_names",
 ]
 
 
 def register_envs() -> None:
-    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks (``gym.make`` and ``gym.make_vec``),
-    and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
+    """Register ``sb3_latent/<domain>-<task>-v0`` for the 19 tasks and the registered ones
+    (``gym.make`` and ``gym.make_vec``), ``sb3_latent/humenv-<task>-v0`` for HumEnv's 54 when humenv
+    is installed, and their latent envs ``sb3_latent/<domain>-<task>-latent-v0``
     (:class:`~sb3_latent.latent_env.BFMLatentEnv`: the shipped model of the domain by default,
     any other with ``gym.make(id, bfm=path)``)."""
     # Imported here: the latent env itself imports this package.
     from sb3_latent.latent_env import latent_env_id
 
-    for domain, tasks in TASKS.items():
-        for task in tasks:
+    domains = [*TASKS, humenv.DOMAIN] if humenv.available() else list(TASKS)
+    for domain in domains:
+        for task in task_names(domain):
             id = env_id(domain, task)
-            if id not in gym.registry:
+            if id not in gym.registry and domain == humenv.DOMAIN:
+                gym.register(
+                    id=id,
+                    entry_point="sb3_latent.envs.humenv:HumEnvTaskEnv",
+                    vector_entry_point="sb3_latent.envs.humenv:HumEnvVectorEnv",
+                    max_episode_steps=humenv.EPISODE_STEPS,
+                    kwargs={"task": task},
+                )
+            elif id not in gym.registry:
                 gym.register(
                     id=id,
                     entry_point="sb3_latent.envs.dmc_env:DMCTaskEnv",
