@@ -26,6 +26,7 @@ from adaptation import RunSpec, read_rows, run_grid
 from dm_control.utils.rewards import tolerance
 
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import env_id, pointmass, register_task
 
 #: The centre of the gap between the two left rooms of the maze (the agent fits there from x = -0.29 to -0.19).
@@ -133,7 +134,7 @@ def write_report(csv_path: Path, report: Path, command: str, eval_episodes: int)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     shipped = [domain for domain in TASKS if (PRETRAINED_DIR / shipped_model(domain) / "config.json").is_file()]
@@ -162,4 +163,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

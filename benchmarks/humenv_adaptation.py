@@ -27,6 +27,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import adaptation  # noqa: E402  (the grid, its CSV and its report)
 
+from sb3_latent.cli import ArgumentParser, run_cli
+
 
 def random_buffer(task: str, steps: int, seed: int = 0):
     """``steps`` transitions of uniform random actions from HumEnv's Fall starts."""
@@ -74,7 +76,7 @@ def prepare(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> None:
     from sb3_latent.envs import humenv
 
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     source = parser.add_mutually_exclusive_group(required=True)
@@ -131,4 +133,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -7,7 +7,6 @@ Usage: ``python benchmarks/humenv_speed.py --out benchmarks/results/humenv_speed
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import platform
 import time
@@ -20,6 +19,7 @@ import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent import LoLA
 from sb3_latent.bfm import InferenceBuffer
 from sb3_latent.bfm.metamotivo import random_metamotivo, s1_archi
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import env_id
 
 
@@ -73,15 +73,15 @@ def lola_rate(id: str, bfm, updates: int, lookahead: int) -> tuple[int, float]:
     return steps, steps / (time.perf_counter() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="move-ego-0-2")
     parser.add_argument("--steps", type=int, default=3000, help="env steps of each raw measurement")
     parser.add_argument("--lola-updates", type=int, default=3)
     parser.add_argument("--lookahead", type=int, default=100)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default=None, help="write the table there (markdown)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     id = env_id("humenv", args.task)
     bfm = random_metamotivo(358, 69, s1_archi(), seed=0)
@@ -123,4 +123,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

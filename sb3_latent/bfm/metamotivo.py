@@ -41,6 +41,7 @@ from sb3_latent.bfm.base import (
     read_safetensors,
 )
 from sb3_latent.bfm.nn import EnsembleLinear
+from sb3_latent.cli import ArgumentParser, run_cli
 
 #: The Hub files of a release that are read; the pickled ones next to them never are.
 HUB_FILES = (CONFIG_FILE, WEIGHTS_FILE)
@@ -687,9 +688,8 @@ def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_latent.bfm.metamotivo SOURCE --out FOLDER``: write a Meta Motivo model
     with ``--buffer-size`` rows of its inference buffer as one folder, ready for
     ``bfm=FOLDER`` (the latent envs, LoLA, ReLA, the zoo)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(description=main.__doc__.split("\n")[0].strip("`"))
+    
+    parser = ArgumentParser(description=main.__doc__.split("\n")[0].strip("`"))
     parser.add_argument("source", help="a Meta Motivo folder or a Hub id (e.g. facebook/metamotivo-S-1)")
     parser.add_argument(
         "--buffer", default=None, help=f"an inference buffer file (default: the Hub release's {HUB_INFERENCE_BUFFER})"
@@ -720,4 +720,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)
