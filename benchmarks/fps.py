@@ -41,6 +41,7 @@ from sb3_latent import BFMLatentEnv, LoLA, ReLA
 from sb3_latent.baselines import TD3Init
 from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, load_bfm
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.explorers import HoldExplorer
 from sb3_latent.envs.suite import parse_env_id
 
@@ -201,9 +202,7 @@ def domain_rows(domains: list[str], steps: dict[str, int], windows: int) -> tupl
 
 
 def main(argv: list[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=DEFAULT_ENV, help="task id")
     parser.add_argument(
         "--bfm", default=None, help="BFM checkpoint folder (default: the shipped model, else an untrained cpu-preset FB)"
@@ -366,4 +365,4 @@ def write_domain_table(args: argparse.Namespace, steps: dict[str, int]) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -15,7 +15,6 @@ markdown file.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import platform
 import sys
@@ -30,6 +29,7 @@ import torch
 from sb3_latent.bfm import evaluate_latents, infer_task_z, load_bfm
 from sb3_latent.bfm.zero_shot import episode_returns
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id
 
 
@@ -115,15 +115,15 @@ def above_random(zero_shot: np.ndarray, *baselines: np.ndarray) -> bool:
     return all(zero_shot.mean() > baseline.mean() + baseline.std() for baseline in baselines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", nargs="+", default=["pointmass_maze_fb"], help="shipped model names or checkpoint folders")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--curve", nargs="*", default=[], metavar="DOMAIN=CSV", help="zero_shot.csv of a pretraining run, per domain")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
     parser.add_argument("--jobs", type=int, default=1, help="models evaluated in parallel processes (default 1)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.episodes < 1 or args.jobs < 1:
         raise SystemExit(f"--episodes and --jobs must be at least 1, got {args.episodes} and {args.jobs}")
     curves = parse_curves(args.curve)
@@ -164,4 +164,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -14,6 +14,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, TimeLimit
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
@@ -28,8 +30,8 @@ def latent_env_id(domain: str, task: str) -> str:
 
 def register_latent_envs() -> None:
     """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks, of
-    HumEnv's 54 when humenv is installed, and of the registered ones (:func:`~sb3_latent.envs.register_task`): :class:`BFMLatentEnv` on the
-    shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``."""
+    HumEnv's 54 when humenv is installed, and of the registered ones (:func:`~sb3_latent.envs.register_task`):
+    :class:`BFMLatentEnv` on the shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``."""
     for domain in domains_with_envs():
         for task in task_names(domain):
             latent_id = latent_env_id(domain, task)
@@ -38,6 +40,24 @@ def register_latent_envs() -> None:
                 gym.register(
                     id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)}
                 )
+
+
+#: Wrappers that change no observation, reward or action (they end episodes, check the API or
+#: record statistics). An algorithm that bypasses an env's wrappers refuses any other.
+NEUTRAL_WRAPPERS: tuple[type[gym.Wrapper], ...] = (
+    TimeLimit, OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, Monitor
+)
+
+
+def changing_wrappers(env: gym.Env) -> list[str]:
+    """The class names of the wrappers around ``env``, outermost first, that are not
+    :data:`NEUTRAL_WRAPPERS`: those that may change its observations, rewards or actions."""
+    names = []
+    while isinstance(env, gym.Wrapper):
+        if not isinstance(env, NEUTRAL_WRAPPERS):
+            names.append(type(env).__name__)
+        env = env.env
+    return names
 
 
 def _task_env_id(task_env: gym.Env) -> str:

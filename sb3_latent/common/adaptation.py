@@ -20,11 +20,13 @@ from __future__ import annotations
 import io
 import os
 import pathlib
+import warnings
 from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.vec_env import VecEnv
@@ -36,7 +38,7 @@ from sb3_latent.bfm.pretrained import resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.common.policies import bfm_actor_kwargs
 from sb3_latent.envs.suite import parse_env_id
-from sb3_latent.latent_env import BFMLatentEnv
+from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
 from sb3_latent.serialization import PickleFreeSaveMixin, load_replay_buffer, save_replay_buffer
 
 SelfBFMAlgorithm = TypeVar("SelfBFMAlgorithm", bound="BFMAdaptationMixin")
@@ -70,6 +72,12 @@ def split_env(env: GymEnv | str | None) -> tuple[GymEnv | str | None, BaseBFM | 
     latent = _find_latent_env(env)
     if latent is None:
         return env, None, None
+    wrappers = changing_wrappers(env)
+    if wrappers:
+        raise ValueError(
+            f"the latent env is wrapped in {wrappers}: ReLA and the TD3 baselines step its task env, which would bypass them; "
+            "wrap the task env instead (e.g. BFMLatentEnv(wrapper(gym.make(task_id))))"
+        )
     return latent.task_env, latent.bfm, latent
 
 
@@ -123,6 +131,8 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         if latent is not None:
             self.bfm_source = latent.bfm_path
         self.z_init, self.warm_start_steps = z_init, warm_start_steps
+        #: Steps not stored in the replay buffer for a non-finite observation, action or reward.
+        self.nonfinite_dropped_transitions = 0
         self._zero_shot: tuple[th.Tensor, th.Tensor] | None = None
         if env is None:
             return
@@ -191,8 +201,36 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         warm start that policy is the frozen initial one (pi_{z_r})."""
         return super()._sample_action(0, action_noise, n_envs)  # type: ignore[misc]
 
+    def _store_transition(
+        self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray, dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's, except that a step whose observations, actions or rewards are not all finite
+        is not stored (one non-finite reward would skip the critic step of every batch that
+        samples it): it is counted and warned about."""
+        normalizer = self._vec_normalize_env  # type: ignore[attr-defined]
+        if normalizer is not None:
+            arrays = [self._last_original_obs, normalizer.get_original_obs(), normalizer.get_original_reward()]
+        else:
+            arrays = [self._last_obs, new_obs, reward]
+        arrays += [buffer_action, *(info.get("terminal_observation") for info in infos)]
+        if all(np.isfinite(np.asarray(array, dtype=np.float64)).all() for array in arrays if array is not None):
+            super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
+            return
+        self.nonfinite_dropped_transitions += 1
+        warnings.warn(
+            f"{type(self).__name__}: a step with a non-finite observation, action or reward (rewards "
+            f"{np.asarray(reward).tolist()}) is not stored in the replay buffer ({self.nonfinite_dropped_transitions} so far)",
+            stacklevel=2,
+        )
+        self._last_obs = new_obs  # what SB3's _store_transition leaves behind, without the transition
+        if normalizer is not None:
+            self._last_original_obs = normalizer.get_original_obs()
+
     def _record_adaptation(self) -> None:
-        """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r) and ``adaptation/z_norm``."""
+        """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r), ``adaptation/z_norm``
+        and ``train/nonfinite_dropped_transitions``."""
+        self.logger.record("train/nonfinite_dropped_transitions", self.nonfinite_dropped_transitions)
         z, z_r = self.policy.actor.z.detach(), self.policy.z_r
         self.logger.record("adaptation/cos_sim_zr", F.cosine_similarity(z, z_r, dim=0).item())  # type: ignore[attr-defined]
         self.logger.record("adaptation/z_norm", z.norm().item())  # type: ignore[attr-defined]

@@ -31,6 +31,7 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
         :func:`sb3_latent.envs.humenv.relabel`)
     :param actions: the actions, shape ``[N, action_dim]``
     :return: rewards, shape ``[N]``, float64
+    :raises ValueError: for a shape that does not fit the task, or a non-finite entry
     """
     domain, task = parse_env_id(env_id)
     if domain == humenv.DOMAIN:
@@ -48,6 +49,11 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
             f"{env_id}: expected actions of shape [{len(physics_states)}, {action_dim}] (one per state), "
             f"got shape {actions.shape}"
         )
+    for name, array in (("physics_states", physics_states), ("actions", actions)):
+        bad = ~np.isfinite(array).all(axis=1)
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise ValueError(f"{env_id}: {name} holds non-finite entries in {int(bad.sum())} rows (the first: row {first})")
     if task in REGISTERED_TASKS[domain]:
         # Looked up on every call: registering the name again replaces the reward.
         return REGISTERED_TASKS[domain][task].relabel(env.physics, physics_states, actions)

@@ -65,7 +65,8 @@ class ReLA(BFMAdaptationMixin, TD3):
     (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
-    ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good value.
+    ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good
+    value, and no actor step follows a skipped critic step.
 
     :param policy: ``"BFMPolicy"`` (:class:`~sb3_latent.rela.policies.ResidualLatentPolicy`).
     :param env: the task env (or id, or VecEnv), or a BFMLatentEnv / latent id (see the module docstring).
@@ -279,10 +280,11 @@ class ReLA(BFMAdaptationMixin, TD3):
             current_q = policy.q_values(data.observations, data.actions, base_values)
             critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
-            if self._optimizer_step("critic", self.critic.optimizer, critic_loss):
+            critic_stepped = self._optimizer_step("critic", self.critic.optimizer, critic_loss)
+            if critic_stepped:
                 critic_losses.append(critic_loss.item())
 
-            if actor_step:
+            if actor_step and critic_stepped:  # never move z on a critic that could not learn from this batch
                 actor_loss = -policy.actor_objective(data.next_observations, next_actions, next_base)
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
