@@ -99,9 +99,11 @@ def needs_shipped_model() -> None:
 def tool_dirs_in_tmp(tmp_path_factory: pytest.TempPathFactory) -> None:
     """SB3 writes the logs of a model without ``tensorboard_log`` to ``SB3_LOGDIR``, else to a new
     ``SB3-<date>`` folder of the system temp dir, and torch.compile its kernels to
-    ``TORCHINDUCTOR_CACHE_DIR``, else to ``<temp dir>/torchinductor_<user>``: both point inside
-    pytest's tmp (subprocesses inherit them)."""
+    ``TORCHINDUCTOR_CACHE_DIR``, else to ``<temp dir>/torchinductor_<user>``, and a local Ray its
+    session files to ``RAY_TMPDIR``, else to ``/tmp/ray``: all three point inside pytest's tmp
+    (subprocesses inherit them)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3_logs")))
         patch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path_factory.mktemp("torchinductor")))
+        patch.setenv("RAY_TMPDIR", str(tmp_path_factory.mktemp("ray")))
         yield

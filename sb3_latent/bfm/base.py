@@ -1,4 +1,4 @@
-"""The BFM interface (README.md, "Contracts") and the safe checkpoint format.
+"""The BFM interface and the safe checkpoint format.
 
 A checkpoint is a folder:
 
@@ -111,7 +111,7 @@ def check_finite_tensors(tensors: dict[str, TensorLike], where: str) -> None:
 
 @dataclasses.dataclass
 class InferenceBuffer:
-    """Reward-free transitions kept with a model to infer task latents (README.md, "Two vectors").
+    """Reward-free transitions kept with a model to infer task latents (w_r is regressed on them; z_r = project(w_r)).
 
     Row ``i`` is the transition ``observation[i] --action[i]--> next_observation[i]`` whose
     resulting physics state is ``next_physics[i]``: relabelling ``(next_physics, action)`` with a
