@@ -43,8 +43,18 @@ PRESETS = {
     "paper": {"episodes": 300, "eval_every": 10, "eval_episodes": 50, "seeds": 5},
 }
 FIELDS = [
-    "bfm", "task", "algo", "seed", "episodes", "env_steps", "return_mean", "return_std",
-    "zero_shot", "improvement_pct", "cos_sim_zr", "wall_s",
+    "bfm",
+    "task",
+    "algo",
+    "seed",
+    "episodes",
+    "env_steps",
+    "return_mean",
+    "return_std",
+    "zero_shot",
+    "improvement_pct",
+    "cos_sim_zr",
+    "wall_s",
 ]
 EPISODE_STEPS = 1000
 
@@ -218,9 +228,17 @@ def run_one(spec: RunSpec, gym_packages: tuple[str, ...] = ()) -> tuple[list[dic
         improvement = 100.0 * (returns.mean() - zero_shot) / abs(zero_shot) if abs(zero_shot) >= 1.0 else math.nan
         rows.append(
             {
-                "bfm": spec.bfm, "task": spec.task, "algo": spec.name, "seed": spec.seed, "episodes": episodes,
-                "env_steps": int(model.num_timesteps), "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "zero_shot": float(zero_shot), "improvement_pct": improvement, "cos_sim_zr": cos,
+                "bfm": spec.bfm,
+                "task": spec.task,
+                "algo": spec.name,
+                "seed": spec.seed,
+                "episodes": episodes,
+                "env_steps": int(model.num_timesteps),
+                "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()),
+                "zero_shot": float(zero_shot),
+                "improvement_pct": improvement,
+                "cos_sim_zr": cos,
                 "wall_s": round(time.time() - start, 1),
             }
         )
@@ -298,7 +316,9 @@ def read_rows(csv_path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def aggregate(rows: list[dict[str, Any]], key: str = "improvement_pct", reps: int = 2000) -> dict[str, dict[int, tuple[float, float, float]]]:
+def aggregate(
+    rows: list[dict[str, Any]], key: str = "improvement_pct", reps: int = 2000
+) -> dict[str, dict[int, tuple[float, float, float]]]:
     """rliable IQM and 95% bootstrap interval of ``key`` over tasks x seeds (the runs pooled, not stratified by task), per
     algorithm and evaluation point: ``{algo: {episodes: (iqm, low, high)}}``. Runs whose
     value is NaN (zero-shot near 0, or no latent) are left out."""
@@ -367,12 +387,14 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
 
     latents = np.load(store)
     rows = read_rows(csv_path)
-    cells = sorted({(r["bfm"], r["task"]) for r in rows if r["algo"] == algo and parse_env_id(r["task"])[0] == "pointmass_maze"})
+    cells = sorted(
+        {(r["bfm"], r["task"]) for r in rows if r["algo"] == algo and parse_env_id(r["task"])[0] == "pointmass_maze"}
+    )
     cells = [(bfm, task) for bfm, task in cells if f"{algo}|{task}|{seed}" in latents]
     if not cells:
         return None
     fig, axes = plt.subplots(1, len(cells), figsize=(2.6 * len(cells), 2.9), squeeze=False)
-    for ax, (bfm_path, task) in zip(axes[0], cells):
+    for ax, (bfm_path, task) in zip(axes[0], cells, strict=False):
         bfm = load_bfm(bfm_folder(bfm_path))
         z = torch.stack([infer_task_z(bfm, task), torch.as_tensor(latents[f"{algo}|{task}|{seed}"])])
         envs = gym.make_vec(task, num_envs=2)
@@ -418,12 +440,16 @@ def improvement_lines(rows: list[dict[str, Any]], improvement: dict[str, dict[in
             finite = sum(np.isfinite(r["improvement_pct"]) for r in cell)
             iqm = points.get(episodes)
             text = f"{iqm[0]:+.1f} [{iqm[1]:+.1f}, {iqm[2]:+.1f}]" if iqm else "n/a"
-            lines.append(f"| {algo} | {episodes} | {text} | {np.mean([r['return_mean'] for r in cell]):.1f} | {finite}/{len(cell)} |")
+            lines.append(
+                f"| {algo} | {episodes} | {text} | {np.mean([r['return_mean'] for r in cell]):.1f} | {finite}/{len(cell)} |"
+            )
     return lines
 
 
 #: A line of the report after which its text is written by hand: :func:`write_report` keeps it.
-HAND_WRITTEN_MARKER = "<!-- Written by hand: benchmarks/adaptation.py keeps everything from this line on when it rewrites the report. -->"
+HAND_WRITTEN_MARKER = (
+    "<!-- Written by hand: benchmarks/adaptation.py keeps everything from this line on when it rewrites the report. -->"
+)
 
 
 def write_report(csv_path: Path, command: str) -> Path:
@@ -448,16 +474,20 @@ def write_report(csv_path: Path, command: str) -> Path:
     lines = [
         "# Adaptation results",
         "",
-        f"Command (the last one to write this report; `{csv_path.name}` holds the runs of every command given this folder): `{command}`  ",
+        f"Command (the last one to write this report; `{csv_path.name}` holds the runs of every command given this folder): "
+        f"`{command}`  ",
         f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; one torch thread per run. "
         f"{len(tasks)} tasks x {len(seeds)} seeds; CSV: `{csv_path.name}`.",
         "",
-        "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across tasks, not stratified) "
+        "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across "
+        "tasks, not stratified) "
         "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
         "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks "
         "(one LoLA update "
-        "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a multiple of "
-        "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each run used the torch matmul precision "
+        "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a "
+        "multiple of "
+        "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each "
+        "run used the torch matmul precision "
         "of the command that ran it, which the CSV does not record.",
         "",
         "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",
@@ -467,15 +497,28 @@ def write_report(csv_path: Path, command: str) -> Path:
     if variants:
         cells = {(r["task"], r["seed"]) for r in all_rows if r["algo"] in variants}
         bases = {algo.split("[")[0] for algo in variants}
-        variant_rows = [r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)]
+        variant_rows = [
+            r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)
+        ]
         variant_improvement = aggregate(variant_rows, "improvement_pct")
         plot_curves(variant_improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement_variants.png")
         variant_tasks = sorted({parse_env_id(task)[1] for task, _ in cells})
-        lines += ["", f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
-                  "", "![variants](improvement_variants.png)", "", *improvement_lines(variant_rows, variant_improvement)]
+        lines += [
+            "",
+            f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
+            "",
+            "![variants](improvement_variants.png)",
+            "",
+            *improvement_lines(variant_rows, variant_improvement),
+        ]
     rows = all_rows
-    lines += ["", "Per task: zero-shot and final return, mean over seeds (min-max in brackets).", "",
-              "| algo | task | seeds | episodes | zero-shot | final return |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Per task: zero-shot and final return, mean over seeds (min-max in brackets).",
+        "",
+        "| algo | task | seeds | episodes | zero-shot | final return |",
+        "|---|---|---|---|---|---|",
+    ]
     for algo in sorted({r["algo"] for r in rows}):
         for task in tasks:
             cell = [r for r in rows if r["algo"] == algo and r["task"] == task]
@@ -492,7 +535,12 @@ def write_report(csv_path: Path, command: str) -> Path:
     for algo in sorted({r["algo"] for r in rows}):
         png = plot_maze_trajectories(csv_path, algo)
         if png is not None:
-            lines += ["", f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:", "", f"![trajectories]({png.name})"]
+            lines += [
+                "",
+                f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:",
+                "",
+                f"![trajectories]({png.name})",
+            ]
     report = out_dir / "adaptation.md"
     text = "\n".join(lines) + "\n\n"
     hand_written = HAND_WRITTEN_MARKER + "\n"
@@ -522,12 +570,20 @@ def build_specs(args: argparse.Namespace) -> list[RunSpec]:
     seeds = range(args.seed_offset, args.seed_offset + args.seeds)
     return [
         RunSpec(
-            bfm=bfm, task=task, algo=algo, seed=seed,
-            episodes=args.episodes, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+            bfm=bfm,
+            task=task,
+            algo=algo,
+            seed=seed,
+            episodes=args.episodes,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
             overrides=overrides,
             matmul_precision=args.matmul_precision,
         )
-        for algo in args.algos.split(",") for overrides in parse_sweep(args.overrides) for task in tasks for seed in seeds
+        for algo in args.algos.split(",")
+        for overrides in parse_sweep(args.overrides)
+        for task in tasks
+        for seed in seeds
     ]
 
 
@@ -559,13 +615,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--domain", default="pointmass_maze")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all of the domain)")
     parser.add_argument("--seeds", type=int, default=None)
-    parser.add_argument("--seed-offset", type=int, default=0, help="first seed (e.g. keep sweep seeds apart from evaluation seeds)")
     parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=V1[,V2...]",
+        "--seed-offset", type=int, default=0, help="first seed (e.g. keep sweep seeds apart from evaluation seeds)"
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=V1[,V2...]",
         help="override a zoo hyperparameter; several values sweep it (the grid of all --set axes)",
     )
     parser.add_argument(
-        "--matmul-precision", choices=("highest", "high", "medium"), default="highest",
+        "--matmul-precision",
+        choices=("highest", "high", "medium"),
+        default="highest",
         help="torch.set_float32_matmul_precision in each run ('medium': bf16 matmuls on CPUs with AMX)",
     )
     parser.add_argument("--episodes", type=int, default=None)
@@ -575,7 +639,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ray", action="store_true", help="one Ray task per run")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start Ray locally)")
     parser.add_argument(
-        "--gym-packages", nargs="+", default=[], metavar="MODULE",
+        "--gym-packages",
+        nargs="+",
+        default=[],
+        metavar="MODULE",
         help="modules registering tasks (sb3_latent.envs.register_task), imported here and by every run",
     )
     args = parser.parse_args(argv)
@@ -588,7 +655,10 @@ def main(argv: list[str] | None = None) -> None:
         elif value < 1:
             parser.error(f"--{flag.replace('_', '-')} {value}: expected >= 1")
     if args.episodes % args.eval_every:
-        parser.error(f"--episodes {args.episodes} is not a multiple of --eval-every {args.eval_every}: the last evaluation would come before the budget ends")
+        parser.error(
+            f"--episodes {args.episodes} is not a multiple of --eval-every {args.eval_every}: the last evaluation would come "
+            "before the budget ends"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
     run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address, gym_packages=tuple(args.gym_packages))

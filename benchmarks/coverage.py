@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{label}: coverage {report.coverage:.3f}, rooms {shares}, {result.wall_time:.1f} s", flush=True)
 
     command = "python " + " ".join(shlex.quote(arg) for arg in [Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
-    text = f"""# Pointmass-maze coverage by explorer
+    text = (
+        f"""# Pointmass-maze coverage by explorer
 
 Each explorer collected {args.episodes} episodes of 1000 steps (seed {args.seed}) with
 `sb3_latent.data.collect`; positions are the next observations of every transition.
@@ -76,7 +77,10 @@ Command: `{command}`
 
 | explorer | steps | coverage | TL | TR | BL | BR | wall time (s) | positions |
 |---|---|---|---|---|---|---|---|---|
-""" + "\n".join(rows) + "\n"
+"""
+        + "\n".join(rows)
+        + "\n"
+    )
     args.results.mkdir(parents=True, exist_ok=True)
     (args.results / "coverage.md").write_text(text)
     print(f"wrote {args.results / 'coverage.md'}")

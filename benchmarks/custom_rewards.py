@@ -134,12 +134,15 @@ def write_report(csv_path: Path, report: Path, command: str, eval_episodes: int)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     shipped = [domain for domain in TASKS if (PRETRAINED_DIR / shipped_model(domain) / "config.json").is_file()]
-    parser.add_argument("--domains", nargs="+", choices=list(TASKS), default=shipped,
-                        help=f"domains to run (default: those with a shipped <domain>_fb: {', '.join(shipped)})")
+    parser.add_argument(
+        "--domains",
+        nargs="+",
+        choices=list(TASKS),
+        default=shipped,
+        help=f"domains to run (default: those with a shipped <domain>_fb: {', '.join(shipped)})",
+    )
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -150,9 +153,17 @@ def main(argv: list[str] | None = None) -> None:
         models = ", ".join(map(shipped_model, missing))
         parser.error(f"--domains {' '.join(missing)}: no shipped model {models} in {PRETRAINED_DIR}")
     specs = [
-        RunSpec(bfm=shipped_model(domain), task=env_id(domain, TASKS[domain][0]), algo="lola", seed=seed,
-                episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes)
-        for domain in args.domains for seed in range(args.seeds)
+        RunSpec(
+            bfm=shipped_model(domain),
+            task=env_id(domain, TASKS[domain][0]),
+            algo="lola",
+            seed=seed,
+            episodes=args.episodes,
+            eval_every=args.episodes,
+            eval_episodes=args.eval_episodes,
+        )
+        for domain in args.domains
+        for seed in range(args.seeds)
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"

@@ -69,7 +69,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.rows < 1:
         parser.error(f"--rows must be at least 1, got {args.rows}")
-    folders = {(domain, name): buffer_dir(args.data, domain, name) for domain in args.domains for name in (args.explorer, args.baseline)}
+    folders = {
+        (domain, name): buffer_dir(args.data, domain, name)
+        for domain in args.domains
+        for name in (args.explorer, args.baseline)
+    }
     missing = [str(folder) for folder in folders.values() if not folder.is_dir()]
     if missing:
         parser.error(f"no dataset folder {', '.join(missing)} (make it with python -m sb3_latent.data.collect)")

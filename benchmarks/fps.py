@@ -48,8 +48,17 @@ from sb3_latent.envs.suite import parse_env_id
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
 #: Env steps timed per row (about 5 minutes in all on one quiet CPU core here).
 DEFAULT_STEPS = {
-    "raw": 20_000, "vec": 50_000, "lola": 60_000, "rela": 2_000, "rela_uncached": 1_500, "rela_pd4": 2_500,
-    "rela_2threads": 2_500, "rela_tf4_2threads": 2_500, "rela_medium": 2_500, "rela_medium_2threads": 3_000, "td3i": 600,
+    "raw": 20_000,
+    "vec": 50_000,
+    "lola": 60_000,
+    "rela": 2_000,
+    "rela_uncached": 1_500,
+    "rela_pd4": 2_500,
+    "rela_2threads": 2_500,
+    "rela_tf4_2threads": 2_500,
+    "rela_medium": 2_500,
+    "rela_medium_2threads": 3_000,
+    "td3i": 600,
     "td3i_medium": 1_000,
 }
 #: Untimed warm-up steps per row.
@@ -94,7 +103,10 @@ def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
     bfm.set_inference_buffer(hold_buffer(env_id))
     bfm.eval().requires_grad_(False)  # as a loaded checkpoint is
     sizes = f"{env.observation_space.shape[0]}, {env.action_space.shape[0]}"
-    return bfm, f"untrained `FBModel({sizes}, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer"
+    return (
+        bfm,
+        f"untrained `FBModel({sizes}, FBConfig())` (cpu preset; no shipped model found), hold-explorer inference buffer",
+    )
 
 
 def median_rate(run_window: Callable[[int], int], steps: int, windows: int) -> tuple[float, int]:
@@ -181,7 +193,9 @@ def parse_steps(items: list[str]) -> dict[str, int]:
     return steps
 
 
-def domain_rows(domains: list[str], steps: dict[str, int], windows: int) -> tuple[list[str], list[tuple[str, str, float, float]]]:
+def domain_rows(
+    domains: list[str], steps: dict[str, int], windows: int
+) -> tuple[list[str], list[tuple[str, str, float, float]]]:
     """Raw single-env stepping and LoLA (defaults) on the first task of each domain, side by side.
 
     :return: the BFM line of each domain, and ``(domain, task id, raw rate, LoLA rate)`` rows
@@ -211,7 +225,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--windows", type=int, default=3, help="timed windows per row (the row reports the median)")
     parser.add_argument("--domains", nargs="+", default=None, help="time only LoLA against raw stepping, per domain")
-    parser.add_argument("--out", default=None, help="markdown file to write (default benchmarks/results/fps.md, fps_domains.md with --domains)")
+    parser.add_argument(
+        "--out", default=None, help="markdown file to write (default benchmarks/results/fps.md, fps_domains.md with --domains)"
+    )
     args = parser.parse_args(argv)
     if args.windows < 1:
         raise SystemExit(f"--windows must be at least 1, got {args.windows}")

@@ -42,7 +42,9 @@ def goal_rows(bfm: FBModel, domain: str, tasks: list[str], n_goals: int) -> list
         reward = relabel(task_id, buffer.next_physics, buffer.action)
         best = np.argsort(-reward)[:n_goals]
         with torch.no_grad():
-            z_goal = bfm.project_z(bfm.backward_net(torch.as_tensor(np.asarray(buffer.next_observation)[best], dtype=torch.float32)))
+            z_goal = bfm.project_z(
+                bfm.backward_net(torch.as_tensor(np.asarray(buffer.next_observation)[best], dtype=torch.float32))
+            )
             z_r = infer_task_z(bfm, task_id).reshape(-1)
         zero_shot = evaluate_latents(bfm, task_id, z_r, n_episodes=n_goals)
         returns = evaluate_latents(bfm, task_id, z_goal, n_episodes=n_goals)
@@ -68,7 +70,10 @@ def main(argv: list[str] | None = None) -> str:
     path = bfm_folder(args.bfm)
     bfm = load_bfm(path)
     if not isinstance(bfm, FBModel):
-        parser.error(f"--bfm {args.bfm}: the goal latents project(B(g)) need FB's backward network B; this checkpoint holds a {type(bfm).__name__}")
+        parser.error(
+            f"--bfm {args.bfm}: the goal latents project(B(g)) need FB's backward network B; this checkpoint holds a "
+            f"{type(bfm).__name__}"
+        )
     if bfm.inference_buffer is None or len(bfm.inference_buffer) < args.goals:
         held = 0 if bfm.inference_buffer is None else len(bfm.inference_buffer)
         parser.error(f"--bfm {args.bfm}: its inference buffer holds {held} states, fewer than --goals={args.goals}")
@@ -81,7 +86,9 @@ def main(argv: list[str] | None = None) -> str:
         parser.error(f"--tasks: {unknown} are not tasks of {domain} ({', '.join(TASKS[domain])})")
     torch.set_num_threads(2)
     rows = goal_rows(bfm, domain, tasks, args.goals)
-    command = " ".join(shlex.quote(a) for a in ["python", "benchmarks/goal_latents.py", *(sys.argv[1:] if argv is None else argv)])
+    command = " ".join(
+        shlex.quote(a) for a in ["python", "benchmarks/goal_latents.py", *(sys.argv[1:] if argv is None else argv)]
+    )
     text = "\n".join(
         [
             f"# Goal latents project(B(g)) against z_r on `{args.bfm}`",
@@ -91,7 +98,8 @@ def main(argv: list[str] | None = None) -> str:
             f"- goals: the {args.goals} states of the inference buffer with the highest task reward; one episode each,",
             "  the i-th goal from the i-th start of `reset(seed=0)`; z_r's episodes use the same starts.",
             "",
-            "| task | lowest goal reward | z_r mean return | goal latents mean | goal latents min - max | goals reaching (return > 1) | mean cos(z_g, z_r) |",
+            "| task | lowest goal reward | z_r mean return | goal latents mean | goal latents min - max | goals reaching "
+            "(return > 1) | mean cos(z_g, z_r) |",
             "|---|---:|---:|---:|---:|---:|---:|",
             *rows,
             "",

@@ -42,7 +42,7 @@ def random_buffer(task: str, steps: int, seed: int = 0):
     rows: dict[str, list[np.ndarray]] = {name: [] for name in InferenceBuffer.field_names()}
     for action in np.random.default_rng(seed).uniform(-1, 1, (steps, 69)).astype(np.float32):
         next_obs, _, _, truncated, _ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=False):
             rows[name].append(value)
         obs = env.reset()[0] if truncated else next_obs
     return InferenceBuffer(**{name: np.stack(value) for name, value in rows.items()})
@@ -65,7 +65,8 @@ def prepare(args: argparse.Namespace) -> Path:
             model.set_inference_buffer(load_inference_buffer(args.buffer, size=args.buffer_size, seed=0))
         elif model.inference_buffer is None:
             raise SystemExit(
-                f"--bfm {args.bfm} has no inference buffer: pass --buffer (e.g. data/buffer_inference_500000.hdf5 of the release)"
+                f"--bfm {args.bfm} has no inference buffer: pass --buffer (e.g. data/buffer_inference_500000.hdf5 of the "
+                "release)"
             )
         else:
             model.set_inference_buffer(model.inference_buffer.subsample(args.buffer_size))
@@ -76,9 +77,7 @@ def prepare(args: argparse.Namespace) -> Path:
 def main(argv: list[str] | None = None) -> None:
     from sb3_latent.envs import humenv
 
-    parser = ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--bfm", help="a Meta Motivo folder or Hub id (e.g. facebook/metamotivo-S-1)")
     source.add_argument("--random-model", action="store_true", help="an S-1-shaped model with random weights (pipeline check)")

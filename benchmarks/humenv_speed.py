@@ -55,7 +55,7 @@ def random_buffer(id: str, steps: int) -> InferenceBuffer:
     rows: dict[str, list[np.ndarray]] = {name: [] for name in InferenceBuffer.field_names()}
     for action in np.random.default_rng(1).uniform(-1, 1, (steps, 69)).astype(np.float32):
         next_obs, _, _, truncated, _ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=False):
             rows[name].append(value)
         obs = env.reset()[0] if truncated else next_obs
     return InferenceBuffer(**{name: np.stack(value) for name, value in rows.items()})
@@ -103,8 +103,10 @@ def main(argv: list[str] | None = None) -> None:
         f"# HumEnv steps per second on `{id}`",
         "",
         f"- command: `python benchmarks/humenv_speed.py --task {args.task} --steps {args.steps} --lola-updates "
-        f"{args.lola_updates} --lookahead {args.lookahead} --threads {args.threads}{' --out ' + args.out if args.out else ''}`",
-        f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__} with {torch.get_num_threads()} thread(s), "
+        f"{args.lola_updates} --lookahead {args.lookahead} --threads "
+        f"{args.threads}{' --out ' + args.out if args.out else ''}`",
+        f"- machine: {platform.processor() or platform.machine()}, torch {torch.__version__} with {torch.get_num_threads()} "
+        "thread(s), "
         f"python {platform.python_version()}, {platform.system()} {platform.release()}",
         f"- BFM: Meta Motivo format, S-1 shapes (FB-CPR, simple networks, z_dim 256), random weights: {n_numbers:,} numbers",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC",
@@ -113,7 +115,8 @@ def main(argv: list[str] | None = None) -> None:
         "|---|---:|---:|",
         *(f"| {name} | {steps:,} | {rate:,.1f} |" for name, steps, rate in rows),
         "",
-        f"- LoLA / raw single env (mean of the two raw runs): **{lola / raw:.2f}x** (target >= 0.5x: {'met' if lola / raw >= 0.5 else 'not met'})",
+        f"- LoLA / raw single env (mean of the two raw runs): **{lola / raw:.2f}x** (target >= 0.5x: "
+        f"{'met' if lola / raw >= 0.5 else 'not met'})",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -53,7 +53,8 @@ def landscape_rows(bfm, domain: str, tasks: list[str], sigmas: list[float], n_la
             # more than 1: the reach rewards leave returns of ~1e-9 far from their target.
             above = (returns > zero_shot + 1.0).mean()
             rows.append(
-                f"| {task} | {sigma:g} | {cos:.3f} | {returns.mean():.1f} | {returns.min():.0f} - {returns.max():.0f} | {above:.0%} |"
+                f"| {task} | {sigma:g} | {cos:.3f} | {returns.mean():.1f} | {returns.min():.0f} - {returns.max():.0f} | "
+                f"{above:.0%} |"
             )
             print(rows[-1], flush=True)
     return rows
@@ -64,7 +65,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--bfm", default="pointmass_maze_fb", help="a shipped model name or a checkpoint folder")
     parser.add_argument("--domain", default="pointmass_maze")
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all of the domain)")
-    parser.add_argument("--sigmas", default="0.05,0.1,0.25,0.5", help="comma-separated standard deviations of the latent noise")
+    parser.add_argument(
+        "--sigmas", default="0.05,0.1,0.25,0.5", help="comma-separated standard deviations of the latent noise"
+    )
     parser.add_argument("--latents", type=int, default=20, help="latents per sigma (one episode each)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the latent noise")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")

@@ -68,7 +68,12 @@ def random_replay(n: int = 100_000) -> OfflineReplay:
 def comparison_config() -> FBConfig:
     """FB at the fixed comparison config (F/actor 256 wide with towers of 128, B 256, batch 512, d = 100)."""
     return dataclasses.replace(
-        MODELS["fb"][0].config_class.preset("cpu"), z_dim=100, hidden_dim=256, embedding_dim=128, backward_hidden_dim=256, batch_size=512
+        MODELS["fb"][0].config_class.preset("cpu"),
+        z_dim=100,
+        hidden_dim=256,
+        embedding_dim=128,
+        backward_hidden_dim=256,
+        batch_size=512,
     )
 
 
@@ -101,7 +106,10 @@ def profile_update(updates: int = 30) -> None:
     total = sum(e.self_cpu_time_total for e in events) / updates / 1e3
     print(f"one update: {per_update * 1e3:.1f} ms ({1 / per_update:.1f} updates/s), {flops / 1e9:.2f} GFLOP of matmuls")
     # The profiler's own overhead per kernel call inflates the total (and the small kernels' share) above the unprofiled time.
-    print(f"profiled: {total:.1f} ms per update, of which matmul kernels {matmul:.1f} ms ({flops / 1e9 / (matmul / 1e3):.0f} GFLOP/s in them)")
+    print(
+        f"profiled: {total:.1f} ms per update, of which matmul kernels {matmul:.1f} ms ({flops / 1e9 / (matmul / 1e3):.0f} "
+        "GFLOP/s in them)"
+    )
     print("largest other kernels, ms per update:")
     others = sorted((e for e in events if e.key not in MATMUL_OPS), key=lambda e: -e.self_cpu_time_total)[:10]
     for event in others:
@@ -133,7 +141,7 @@ class _ReferenceReplay:
     def __init__(self, replay: OfflineReplay, generator: torch.Generator) -> None:
         self.replay, self.generator = replay, generator
 
-    def __getitem__(self, key: str) -> "_ReferenceReplay":
+    def __getitem__(self, key: str) -> _ReferenceReplay:
         if key != "train":
             raise KeyError(f"the reference asked for replay[{key!r}]: only 'train' is provided")
         return self
@@ -141,7 +149,11 @@ class _ReferenceReplay:
     def sample(self, n: int) -> dict[str, Any]:
         batch = self.replay.sample(n, self.generator)
         # terminated is [n, 1], as FBAgent reads it: its discount then scales row i of the [n, n] measure by transition i's.
-        return {"observation": batch.obs, "action": batch.action, "next": {"observation": batch.next_obs, "terminated": batch.discount[:, None] == 0}}
+        return {
+            "observation": batch.obs,
+            "action": batch.action,
+            "next": {"observation": batch.next_obs, "terminated": batch.discount[:, None] == 0},
+        }
 
 
 def reference_agent(path: Path, config: FBConfig) -> Any:
@@ -152,9 +164,14 @@ def reference_agent(path: Path, config: FBConfig) -> Any:
     compilation. One difference is left: its actor step evaluates F at a noisy action, ours at
     pi's own (same cost)."""
     if not (path / "metamotivo" / "fb" / "agent.py").is_file():
-        raise SystemExit(f"--reference {path}: no metamotivo/fb/agent.py there (give the folder that holds the metamotivo package)")
+        raise SystemExit(
+            f"--reference {path}: no metamotivo/fb/agent.py there (give the folder that holds the metamotivo package)"
+        )
     if config.embedding_dim != config.hidden_dim // 2:
-        raise SystemExit(f"--reference: the reference's towers are hidden / 2 = {config.hidden_dim // 2} wide, the config's {config.embedding_dim}")
+        raise SystemExit(
+            f"--reference: the reference's towers are hidden / 2 = {config.hidden_dim // 2} wide, the config's "
+            f"{config.embedding_dim}"
+        )
     sys.path.insert(0, str(path))
     import metamotivo
     from metamotivo.fb.agent import FBAgent
@@ -190,15 +207,29 @@ def reference_agent(path: Path, config: FBConfig) -> Any:
     with contextlib.redirect_stdout(io.StringIO()):
         agent = FBAgent(**kwargs)
     train = agent.cfg.train
-    taken = {"batch_size": train.batch_size, "discount": train.discount, "fb_pessimism_penalty": train.fb_pessimism_penalty,
-             "actor_pessimism_penalty": train.actor_pessimism_penalty}
+    taken = {
+        "batch_size": train.batch_size,
+        "discount": train.discount,
+        "fb_pessimism_penalty": train.fb_pessimism_penalty,
+        "actor_pessimism_penalty": train.actor_pessimism_penalty,
+    }
     if taken != kwargs["train"] or not isinstance(agent._model._obs_normalizer, torch.nn.Identity):
-        raise SystemExit(f"--reference: the agent did not take the settings asked for (asked {kwargs['train']} without a normaliser, got {taken}, {agent._model._obs_normalizer})")
+        raise SystemExit(
+            f"--reference: the agent did not take the settings asked for (asked {kwargs['train']} without a normaliser, got "
+            f"{taken}, {agent._model._obs_normalizer})"
+        )
     ours = MODELS["fb"][0](OBS_DIM, ACTION_DIM, config)
-    for name, theirs in (("forward_net", agent._model._forward_map), ("backward_net", agent._model._backward_map), ("actor", agent._model._actor)):
+    for name, theirs in (
+        ("forward_net", agent._model._forward_map),
+        ("backward_net", agent._model._backward_map),
+        ("actor", agent._model._actor),
+    ):
         count, reference_count = (sum(p.numel() for p in module.parameters()) for module in (getattr(ours, name), theirs))
         if count != reference_count:
-            raise SystemExit(f"--reference: {name} has {count} parameters here and {reference_count} in the reference: not the same architecture")
+            raise SystemExit(
+                f"--reference: {name} has {count} parameters here and {reference_count} in the reference: not the same "
+                "architecture"
+            )
     return agent
 
 
@@ -230,14 +261,21 @@ def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
         flops[name] = counter.get_total_flops() / 1e9
     pairs = [(window_rate(ours, seconds), window_rate(reference, seconds)) for _ in range(repeats)]
     ratios = sorted(a / b for a, b in pairs)
-    print(f"comparison config: batch {config.batch_size}, hidden {config.hidden_dim}, towers {config.embedding_dim}, B {config.backward_hidden_dim}, d = {config.z_dim}")
+    print(
+        f"comparison config: batch {config.batch_size}, hidden {config.hidden_dim}, towers {config.embedding_dim}, B "
+        f"{config.backward_hidden_dim}, d = {config.z_dim}"
+    )
     print("| implementation | matmul GFLOP per update | updates/s, median of the windows | range |")
     print("|---|---|---|---|")
-    for label, name, rates in (("sb3_latent FBTrainer", "ours", [a for a, _ in pairs]), (f"reference FBAgent ({path})", "reference", [b for _, b in pairs])):
+    for label, name, rates in (
+        ("sb3_latent FBTrainer", "ours", [a for a, _ in pairs]),
+        (f"reference FBAgent ({path})", "reference", [b for _, b in pairs]),
+    ):
         print(f"| {label} | {flops[name]:.2f} | {statistics.median(rates):.1f} | {min(rates):.1f}-{max(rates):.1f} |")
     print(
         f"ours / reference over {repeats} pairs of {seconds:g} s windows: median {statistics.median(ratios):.2f}x, "
-        f"quartiles {ratios[len(ratios) // 4]:.2f}-{ratios[(3 * len(ratios)) // 4]:.2f}, range {ratios[0]:.2f}-{ratios[-1]:.2f}"
+        f"quartiles {ratios[len(ratios) // 4]:.2f}-{ratios[(3 * len(ratios)) // 4]:.2f}, range "
+        f"{ratios[0]:.2f}-{ratios[-1]:.2f}"
     )
 
 
@@ -250,7 +288,10 @@ def updates_per_second(
     trainer = trainer_cls(model_cls(OBS_DIM, ACTION_DIM, config), seed=0, compile=compile, precision=precision)
     for _ in range(warmup):
         trainer.update(replay.sample(config.batch_size, trainer.generator))
-    rates = [window_rate(lambda: trainer.update(replay.sample(config.batch_size, trainer.generator)), seconds) for _ in range(repeats)]
+    rates = [
+        window_rate(lambda: trainer.update(replay.sample(config.batch_size, trainer.generator)), seconds)
+        for _ in range(repeats)
+    ]
     return float(np.median(rates))
 
 
@@ -261,8 +302,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed windows per row (the median is printed)")
     parser.add_argument("--models", default=",".join(MODELS))
     parser.add_argument("--skip-paper", action="store_true", help="leave out the (slow) paper presets")
-    parser.add_argument("--profile", action="store_true", help="take one FB update at the comparison config apart instead (uses --threads only)")
-    parser.add_argument("--reference", type=Path, default=None, help="a checkout holding the metamotivo package: time its FBAgent beside ours instead")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="take one FB update at the comparison config apart instead (uses --threads only)",
+    )
+    parser.add_argument(
+        "--reference",
+        type=Path,
+        default=None,
+        help="a checkout holding the metamotivo package: time its FBAgent beside ours instead",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} threads")

@@ -72,7 +72,7 @@ def rank_table(csv_path: Path, top: int | None = None) -> str:
     keys = list(dict.fromkeys(key for label in ranked for key in parse_label(label)[1]))
     short = [task.split("-", 1)[-1].removesuffix("-v0") for task in tasks]
     lines = [
-        "zero-shot: " + ", ".join(f"{name} {np.mean(zero_shot[task]):.1f}" for name, task in zip(short, tasks)),
+        "zero-shot: " + ", ".join(f"{name} {np.mean(zero_shot[task]):.1f}" for name, task in zip(short, tasks, strict=False)),
         "",
         "| rank | " + " | ".join(keys) + " | mean gain | " + " | ".join(short) + " |",
         "|---" * (2 + len(keys) + len(tasks)) + "|",

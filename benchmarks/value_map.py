@@ -83,16 +83,22 @@ def main(argv: list[str] | None = None) -> str:
     if bfm.domain not in (None, "pointmass_maze"):
         raise SystemExit(f"--bfm {args.bfm}: a {bfm.domain} model; the value map is drawn over the pointmass maze")
     lines = [
-        f"psi(s, pi_z_r(s), z_r)^T w_r of `{args.bfm}` (its estimate of the discounted return of pi_z_r from s, on the reward's "
-        f"scale: at most {1 / (1 - bfm.config.discount):.0f} for rewards in [0, 1]) at zero velocity, mean over each room's free-space grid points:",
+        f"psi(s, pi_z_r(s), z_r)^T w_r of `{args.bfm}` (its estimate of the discounted return of pi_z_r from s, on the "
+        "reward's "
+        f"scale: at most {1 / (1 - bfm.config.discount):.0f} for rewards in [0, 1]) at zero velocity, mean over each room's "
+        "free-space grid points:",
         "",
     ]
     lines += ["| task | " + " | ".join(ROOM_NAMES) + " |", "|---|" + "---:|" * len(ROOM_NAMES)]
     fig, axes = plt.subplots(1, len(REACH_TASKS), figsize=(4.2 * len(REACH_TASKS), 4), constrained_layout=True)
-    for ax, task in zip(axes, REACH_TASKS):
+    for ax, task in zip(axes, REACH_TASKS, strict=False):
         xy, value = value_grid(bfm, task, args.grid)
         rooms = room_of(xy)
-        lines.append(f"| {task} | " + " | ".join(f"{np.nanmean(np.where(rooms == r, value, np.nan)):.1f}" for r in range(len(ROOM_NAMES))) + " |")
+        lines.append(
+            f"| {task} | "
+            + " | ".join(f"{np.nanmean(np.where(rooms == r, value, np.nan)):.1f}" for r in range(len(ROOM_NAMES)))
+            + " |"
+        )
         edge = JOINT_LIMIT * (1 + 1 / (args.grid - 1))  # pixels centred on the grid points
         image = ax.imshow(value, extent=(-edge, edge, -edge, edge), cmap="viridis")
         draw_walls(ax)
@@ -107,7 +113,9 @@ def main(argv: list[str] | None = None) -> str:
     command = shlex.join(["python", "benchmarks/value_map.py", *(argv if argv is not None else sys.argv[1:])])
     lines += ["", f"Map: `{args.out}`. Command: `{command}`"]
     text = "\n".join(lines) + "\n"
-    Path(args.out).with_suffix(".md").write_text(f"# Value map of `{args.bfm}`\n\n![value map]({Path(args.out).name})\n\n" + text)
+    Path(args.out).with_suffix(".md").write_text(
+        f"# Value map of `{args.bfm}`\n\n![value map]({Path(args.out).name})\n\n" + text
+    )
     print(text)
     return text
 

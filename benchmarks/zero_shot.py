@@ -27,20 +27,30 @@ import numpy as np
 import torch
 
 from sb3_latent.bfm import evaluate_latents, infer_task_z, load_bfm
-from sb3_latent.bfm.zero_shot import episode_returns
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
+from sb3_latent.bfm.zero_shot import episode_returns
 from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import TASKS, env_id
-
 
 #: FB zero-shot returns published on ExoRL RND data (``../shared/ANCHORS.md``): Touati et al. 2023 (T),
 #: App. H.2, for the locomotion domains; Agarwal et al. 2024 (P), Table 1, for the maze's reach tasks.
 PUBLISHED_FB = {
-    ("walker", "stand"): 890, ("walker", "walk"): 760, ("walker", "run"): 388, ("walker", "flip"): 578,
-    ("cheetah", "run"): 247, ("cheetah", "run_backward"): 185, ("cheetah", "walk"): 827, ("cheetah", "walk_backward"): 793,
-    ("quadruped", "stand"): 815, ("quadruped", "walk"): 528, ("quadruped", "run"): 429, ("quadruped", "jump"): 651,
-    ("pointmass_maze", "reach_top_left"): 898, ("pointmass_maze", "reach_top_right"): 275,
-    ("pointmass_maze", "reach_bottom_left"): 517, ("pointmass_maze", "reach_bottom_right"): 19,
+    ("walker", "stand"): 890,
+    ("walker", "walk"): 760,
+    ("walker", "run"): 388,
+    ("walker", "flip"): 578,
+    ("cheetah", "run"): 247,
+    ("cheetah", "run_backward"): 185,
+    ("cheetah", "walk"): 827,
+    ("cheetah", "walk_backward"): 793,
+    ("quadruped", "stand"): 815,
+    ("quadruped", "walk"): 528,
+    ("quadruped", "run"): 429,
+    ("quadruped", "jump"): 651,
+    ("pointmass_maze", "reach_top_left"): 898,
+    ("pointmass_maze", "reach_top_right"): 275,
+    ("pointmass_maze", "reach_bottom_left"): 517,
+    ("pointmass_maze", "reach_bottom_right"): 19,
 }
 
 
@@ -70,7 +80,7 @@ def curve_table(curve_csv: Path, png: Path) -> str:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for task, points in curves.items():
-        ax.plot(*zip(*points), label=task, marker=".")
+        ax.plot(*zip(*points, strict=False), label=task, marker=".")
     ax.set_xlabel("pretraining updates")
     ax.set_ylabel(f"zero-shot return ({curve_csv.name})")
     ax.legend(fontsize=7)
@@ -105,8 +115,11 @@ def evaluate_model(name: str, episodes: int, seed: int) -> tuple[str, list[tuple
         random_z = evaluate_latents(bfm, task_id, bfm.sample_z(episodes, generator=generator), episodes, seed=seed)
         random_actions = random_policy_returns(task_id, episodes, seed)
         rows.append((task, zero_shot, random_z, random_actions))
-        print(f"{name} {task}: zero-shot {zero_shot.mean():.1f}, random z {random_z.mean():.1f}, "
-              f"random actions {random_actions.mean():.1f}", flush=True)
+        print(
+            f"{name} {task}: zero-shot {zero_shot.mean():.1f}, random z {random_z.mean():.1f}, "
+            f"random actions {random_actions.mean():.1f}",
+            flush=True,
+        )
     return bfm.domain, rows
 
 
@@ -120,7 +133,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--model", nargs="+", default=["pointmass_maze_fb"], help="shipped model names or checkpoint folders")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--curve", nargs="*", default=[], metavar="DOMAIN=CSV", help="zero_shot.csv of a pretraining run, per domain")
+    parser.add_argument(
+        "--curve", nargs="*", default=[], metavar="DOMAIN=CSV", help="zero_shot.csv of a pretraining run, per domain"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/zero_shot.md"))
     parser.add_argument("--jobs", type=int, default=1, help="models evaluated in parallel processes (default 1)")
     args = parser.parse_args(argv)
@@ -137,8 +152,10 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"Command: `python {' '.join(sys.argv)}`  ",
         f"Machine: {platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}. "
-        f"Mean ± std over {args.episodes} episodes of 1000 steps (max return 1000), env seeds {args.seed}..{args.seed + args.episodes - 1}. "
-        "Published FB: paper-size networks trained for 1M+ updates on 5-10M RND transitions (`../shared/ANCHORS.md`), a reference, "
+        f"Mean ± std over {args.episodes} episodes of 1000 steps (max return 1000), env seeds "
+        f"{args.seed}..{args.seed + args.episodes - 1}. "
+        "Published FB: paper-size networks trained for 1M+ updates on 5-10M RND transitions (`../shared/ANCHORS.md`), a "
+        "reference, "
         "not a like-for-like comparison.",
         "",
         "| model | task | zero-shot pi_{z_r} | random z (no-I) | random actions | above random (mean > mean + std of both) "
@@ -147,18 +164,26 @@ def main(argv: list[str] | None = None) -> None:
     ]
     with ProcessPoolExecutor(max_workers=args.jobs, initializer=torch.set_num_threads, initargs=(1,)) as pool:
         results = list(pool.map(evaluate_model, args.model, [args.episodes] * len(args.model), [args.seed] * len(args.model)))
-    for name, (domain, rows) in zip(args.model, results):
+    for name, (domain, rows) in zip(args.model, results, strict=False):
         for task, zs, rz, ra in rows:
             published = PUBLISHED_FB.get((domain, task))
             share = "" if not published else f"{zs.mean() / published:.2f}"
             lines.append(
-                f"| `{name}` | {task} | {cell(zs)} | {cell(rz)} | {cell(ra)} | {'yes' if above_random(zs, rz, ra) else '**no**'} "
+                f"| `{name}` | {task} | {cell(zs)} | {cell(rz)} | {cell(ra)} | "
+                f"{'yes' if above_random(zs, rz, ra) else '**no**'} "
                 f"| {'' if published is None else published} | {share} |"
             )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     for domain, curve in curves.items():
         png = args.out.with_name(f"{args.out.stem}_curve_{domain}.png")
-        lines += ["", f"## {domain}: learning curve ({curve}, 10 episodes per point)", "", f"![curve]({png.name})", "", curve_table(curve, png)]
+        lines += [
+            "",
+            f"## {domain}: learning curve ({curve}, 10 episodes per point)",
+            "",
+            f"![curve]({png.name})",
+            "",
+            curve_table(curve, png),
+        ]
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 

@@ -45,7 +45,11 @@ def register_latent_envs() -> None:
 #: Wrappers that change no observation, reward or action (they end episodes, check the API or
 #: record statistics). An algorithm that bypasses an env's wrappers refuses any other.
 NEUTRAL_WRAPPERS: tuple[type[gym.Wrapper], ...] = (
-    TimeLimit, OrderEnforcing, PassiveEnvChecker, RecordEpisodeStatistics, Monitor
+    TimeLimit,
+    OrderEnforcing,
+    PassiveEnvChecker,
+    RecordEpisodeStatistics,
+    Monitor,
 )
 
 

@@ -71,7 +71,9 @@ def _object_classes() -> tuple[type, ...]:
     from stable_baselines3.common import utils
     from stable_baselines3.common.noise import ActionNoise
 
-    schedules = tuple(getattr(utils, name) for name in ("FloatSchedule", "ConstantSchedule", "LinearSchedule") if hasattr(utils, name))
+    schedules = tuple(
+        getattr(utils, name) for name in ("FloatSchedule", "ConstantSchedule", "LinearSchedule") if hasattr(utils, name)
+    )
     return (ActionNoise, *schedules)
 
 
@@ -95,7 +97,9 @@ def _import_class(path: str) -> type:
 
         module = importlib.import_module(module_name)
     if module is None:
-        raise ValueError(f"the zip names {path!r}, from a module that is not imported: import it first, or pass custom_objects")
+        raise ValueError(
+            f"the zip names {path!r}, from a module that is not imported: import it first, or pass custom_objects"
+        )
     obj: Any = module
     for name in qualname.split("."):
         # vars(), not getattr: a module's __getattr__ hook could import or run something.
@@ -113,7 +117,9 @@ def encode(value: Any, key: str) -> Any:
         try:
             _import_class(_class_path(value))
         except ValueError as error:
-            raise ValueError(f"{key}: {value!r} cannot be saved without pickle ({error}); pass it as custom_objects on load") from error
+            raise ValueError(
+                f"{key}: {value!r} cannot be saved without pickle ({error}); pass it as custom_objects on load"
+            ) from error
         return {TAG: "class", "path": _class_path(value)}
     if isinstance(value, enum.Enum):
         return {TAG: "enum", "path": _class_path(type(value)), "value": encode(value.value, key)}
@@ -139,11 +145,15 @@ def encode(value: Any, key: str) -> Any:
             "object (stable_baselines3.common.utils.LinearSchedule) instead"
         )
     if _is_object_class(type(value)):
-        return {TAG: "object", "path": _class_path(type(value)), "state": {k: encode(v, f"{key}.{k}") for k, v in vars(value).items()}}
+        return {
+            TAG: "object",
+            "path": _class_path(type(value)),
+            "state": {k: encode(v, f"{key}.{k}") for k, v in vars(value).items()},
+        }
     raise ValueError(f"{key}: cannot save a {type(value).__name__} without pickle")
 
 
-def decode(value: Any) -> Any:
+def decode(value: Any) -> Any:  # noqa: C901 (one branch per encoded type)
     """The inverse of :func:`encode`."""
     if isinstance(value, list):
         return [decode(v) for v in value]
@@ -243,7 +253,9 @@ class PickleFreeSaveMixin:
             vars(self).update(originals)
 
     @classmethod
-    def load(cls, path: Any, env: Any = None, device: Any = "auto", custom_objects: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+    def load(
+        cls, path: Any, env: Any = None, device: Any = "auto", custom_objects: dict[str, Any] | None = None, **kwargs: Any
+    ) -> Any:
         """SB3's ``load`` with the encoded attributes rebuilt; a zip holding a pickled entry that
         ``custom_objects`` does not replace is refused."""
         if isinstance(env, str):  # an env id, as the constructors accept
@@ -255,7 +267,8 @@ class PickleFreeSaveMixin:
             raise ValueError(
                 f"{path}: the entries {pickled} are pickled (saved by SB3's own save or an earlier version of this "
                 "package); they are not unpickled here. Pass replacements as custom_objects={...}, or, if you trust the "
-                f"file, load it once with stable_baselines3.common.base_class.BaseAlgorithm.load.__func__({cls.__name__}, path, ...) "
+                f"file, load it once with stable_baselines3.common.base_class.BaseAlgorithm.load.__func__({cls.__name__}, "
+                "path, ...) "
                 "and save it again"
             )
         rebuilt = {k: decode(v) for k, v in data.items() if isinstance(v, dict) and TAG in v and k not in custom_objects}
@@ -310,7 +323,9 @@ def save_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase
         np.savez(path, **contents)
 
 
-def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any, n_envs: int) -> Any:
+def load_replay_buffer(
+    path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any, n_envs: int
+) -> Any:
     """The inverse of :func:`save_replay_buffer`, checked against the model's spaces; read with
     ``allow_pickle=False``, so an SB3 pickle (``.pkl``) is refused with a clear error."""
     from stable_baselines3.common.buffers import ReplayBuffer
@@ -322,15 +337,22 @@ def load_replay_buffer(path: str | pathlib.Path | io.BufferedIOBase, observation
             header = json.loads(str(npz["header"]))
             arrays = {name: npz[name] for name in npz.files if name != "header"}
     except (ValueError, OSError, KeyError) as error:
-        raise ValueError(f"{path}: not a replay buffer saved by this package (an .npz with a header; SB3's pickles are not read): {error}") from error
+        raise ValueError(
+            f"{path}: not a replay buffer saved by this package (an .npz with a header; SB3's pickles are not read): {error}"
+        ) from error
     cls = _import_class(header["class"])
     if not issubclass(cls, ReplayBuffer):
         raise ValueError(f"{path}: {header['class']} is not a ReplayBuffer")
     if header["n_envs"] != n_envs:
         raise ValueError(f"{path}: the buffer holds transitions of {header['n_envs']} envs, but this model steps {n_envs}")
     buffer = cls(
-        header["buffer_size"] * header["n_envs"], observation_space, action_space, device=device, n_envs=header["n_envs"],
-        optimize_memory_usage=header["optimize_memory_usage"], handle_timeout_termination=header["handle_timeout_termination"],
+        header["buffer_size"] * header["n_envs"],
+        observation_space,
+        action_space,
+        device=device,
+        n_envs=header["n_envs"],
+        optimize_memory_usage=header["optimize_memory_usage"],
+        handle_timeout_termination=header["handle_timeout_termination"],
         **header["kwargs"],
     )
     for name, array in arrays.items():

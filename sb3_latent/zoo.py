@@ -9,8 +9,9 @@ is the zoo's. Every algorithm has an optuna sampler for ``-optimize``.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import optuna
 from stable_baselines3 import TD3

@@ -19,8 +19,25 @@ def bfm_path(tmp_path_factory, make_tiny_fb):
 
 def run(out: Path, bfm: Path, *extra: str) -> subprocess.CompletedProcess:
     command = [
-        sys.executable, str(SCRIPT), "--bfm", str(bfm), "--algos", "lola,rela", "--tasks", "reach_top_left,loop",
-        "--seeds", "1", "--episodes", "1", "--eval-every", "1", "--eval-episodes", "2", "--out", str(out), *extra,
+        sys.executable,
+        str(SCRIPT),
+        "--bfm",
+        str(bfm),
+        "--algos",
+        "lola,rela",
+        "--tasks",
+        "reach_top_left,loop",
+        "--seeds",
+        "1",
+        "--episodes",
+        "1",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--out",
+        str(out),
+        *extra,
     ]
     return subprocess.run(command, capture_output=True, text=True, timeout=900)
 
@@ -96,7 +113,9 @@ def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
     adaptation = load_benchmark()
     points = adaptation.parse_sweep(["policy_kwargs.log_std_init=-2.3,-0.69"])
     assert points == [(("policy_kwargs.log_std_init", -2.3),), (("policy_kwargs.log_std_init", -0.69),)]
-    spec = adaptation.RunSpec("pointmass_maze_fb", "sb3_latent/pointmass_maze-square-v0", "lola", 0, 1, 1, 1, overrides=points[0])
+    spec = adaptation.RunSpec(
+        "pointmass_maze_fb", "sb3_latent/pointmass_maze-square-v0", "lola", 0, 1, 1, 1, overrides=points[0]
+    )
     model, _ = adaptation.build_model(spec)
     assert math.isclose(model.policy.log_std_init, -2.3)
     assert model.policy.log_std.detach().exp().allclose(model.policy.log_std.new_tensor(math.exp(-2.3)))
@@ -127,11 +146,14 @@ def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch):
         adaptation.zoo_hyperparams("td3_z", "sb3_latent/pointmass_maze-loop-latent-v0")
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--episodes", "5", "--eval-every", "2"], "--episodes 5 is not a multiple of --eval-every 2"),
-    (["--episodes", "0"], "--episodes 0: expected >= 1"),
-    (["--eval-every", "0"], "--eval-every 0: expected >= 1"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--episodes", "5", "--eval-every", "2"], "--episodes 5 is not a multiple of --eval-every 2"),
+        (["--episodes", "0"], "--episodes 0: expected >= 1"),
+        (["--eval-every", "0"], "--eval-every 0: expected >= 1"),
+    ],
+)
 def test_budgets_that_the_grid_cannot_honour_are_refused(flags, message, tmp_path, capsys):
     adaptation = load_benchmark()
     with pytest.raises(SystemExit):
@@ -206,7 +228,9 @@ def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
     """Latent i runs from the same start as z_r's episode i, so sigma = 0 gives z_r's returns."""
     from sb3_latent.bfm import load_pretrained
 
-    zero_shot_row, perturbed_row = load_benchmark("latent_landscape").landscape_rows(load_pretrained(), "pointmass_maze", ["loop"], [0.0], 2, 0)
+    zero_shot_row, perturbed_row = load_benchmark("latent_landscape").landscape_rows(
+        load_pretrained(), "pointmass_maze", ["loop"], [0.0], 2, 0
+    )
     zero_shot_cells, perturbed_cells = zero_shot_row.split("|"), perturbed_row.split("|")
     assert perturbed_cells[3].strip() == "1.000"
     assert perturbed_cells[4:6] == zero_shot_cells[4:6]

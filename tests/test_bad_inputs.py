@@ -26,8 +26,21 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent import BFMLatentEnv, LoLA, ReLA
 from sb3_latent.baselines import TD3Init
-from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, FBTrainer, HILPConfig, HILPModel, HILPTrainer, PSMConfig
-from sb3_latent.bfm import PSMModel, PSMTrainer, TransitionBatch, evaluate_latents, load_bfm
+from sb3_latent.bfm import (
+    CheckpointError,
+    FBConfig,
+    FBModel,
+    FBTrainer,
+    HILPConfig,
+    HILPModel,
+    HILPTrainer,
+    PSMConfig,
+    PSMModel,
+    PSMTrainer,
+    TransitionBatch,
+    evaluate_latents,
+    load_bfm,
+)
 from sb3_latent.bfm.base import file_sha256, recover_interrupted_save
 from sb3_latent.bfm.train import main as train_main
 from sb3_latent.data.collect import CollectConfig, collect
@@ -36,8 +49,18 @@ from sb3_latent.envs import TASKS, env_id, relabel
 
 TASK = env_id("pointmass_maze", "reach_top_left")
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
-TINY_SET = ["--set", "z_dim=8", "--set", "hidden_dim=32", "--set", "embedding_dim=16", "--set", "backward_hidden_dim=32",
-            "--set", "batch_size=32"]
+TINY_SET = [
+    "--set",
+    "z_dim=8",
+    "--set",
+    "hidden_dim=32",
+    "--set",
+    "embedding_dim=16",
+    "--set",
+    "backward_hidden_dim=32",
+    "--set",
+    "batch_size=32",
+]
 LOLA_TINY = {"n_trajectories": 4, "n_latents_per_state": 2, "lookahead_horizon": 5}
 
 
@@ -69,8 +92,28 @@ def poison(buffer: Path, value: float, rows: slice) -> Path:
 
 
 def pretrain(dataset: Path, out: Path, steps: int, *extra: str) -> None:
-    train_main(["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(dataset), "--steps", str(steps),
-                "--out", str(out), "--checkpoint-every", "10", "--eval-tasks", "none", "--log-every", "10", *TINY_SET, *extra])
+    train_main(
+        [
+            "--model",
+            "fb",
+            "--domain",
+            "pointmass_maze",
+            "--dataset",
+            str(dataset),
+            "--steps",
+            str(steps),
+            "--out",
+            str(out),
+            "--checkpoint-every",
+            "10",
+            "--eval-tasks",
+            "none",
+            "--log-every",
+            "10",
+            *TINY_SET,
+            *extra,
+        ]
+    )
 
 
 # -- 1. pretraining never saves a NaN model ------------------------------------------------
@@ -112,8 +155,20 @@ def test_set_values_outside_their_domain_stop_before_the_data_is_read(value, tmp
     [
         (FBModel, FBTrainer, FBConfig(z_dim=8, hidden_dim=32, embedding_dim=16, backward_hidden_dim=32, batch_size=16)),
         (HILPModel, HILPTrainer, HILPConfig(z_dim=8, hidden_dim=32, embedding_dim=16, feature_hidden_dim=32, batch_size=16)),
-        (PSMModel, PSMTrainer, PSMConfig(z_dim=8, hidden_dim=32, embedding_dim=16, feature_hidden_dim=32, batch_size=16,
-                                         codebook_size=8, basis_dim=8, feature_steps=0)),
+        (
+            PSMModel,
+            PSMTrainer,
+            PSMConfig(
+                z_dim=8,
+                hidden_dim=32,
+                embedding_dim=16,
+                feature_hidden_dim=32,
+                batch_size=16,
+                codebook_size=8,
+                basis_dim=8,
+                feature_steps=0,
+            ),
+        ),
     ],
     ids=["fb", "hilp", "psm"],
 )
@@ -195,8 +250,10 @@ def test_property_any_non_finite_entry_raises_and_any_finite_one_steps(domain, b
         # A restore state near a start state (a far one can be a finite but unstable physics state).
         shift = data.draw(st.lists(st.floats(-0.01, 0.01), min_size=start.size, max_size=start.size))
         state = start + np.asarray(shift).reshape(start.shape)
-        action = np.asarray(data.draw(st.lists(st.floats(-1, 1), min_size=int(np.prod(action_shape)),
-                                               max_size=int(np.prod(action_shape)))), np.float32).reshape(action_shape)
+        action = np.asarray(
+            data.draw(st.lists(st.floats(-1, 1), min_size=int(np.prod(action_shape)), max_size=int(np.prod(action_shape)))),
+            np.float32,
+        ).reshape(action_shape)
         bad_state, bad_action = data.draw(st.booleans()), data.draw(st.booleans())
         if bad_state:
             state.flat[data.draw(st.integers(0, state.size - 1))] = data.draw(entries)
@@ -235,8 +292,10 @@ def test_lola_refuses_wrappers_its_rollouts_bypass(bfm_path):
     latent = BFMLatentEnv(TASK, bfm_path)
     for env, wrapper in [
         (TransformReward(latent, plus_100), "TransformReward"),
-        (BFMLatentEnv(TransformObservation(gym.make(TASK), lambda o: 2 * o, gym.make(TASK).observation_space), bfm_path),
-         "TransformObservation"),
+        (
+            BFMLatentEnv(TransformObservation(gym.make(TASK), lambda o: 2 * o, gym.make(TASK).observation_space), bfm_path),
+            "TransformObservation",
+        ),
         (VecNormalize(DummyVecEnv([lambda: latent])), "VecNormalize"),
     ]:
         with pytest.raises(ValueError, match=wrapper):
@@ -256,11 +315,17 @@ def test_rela_and_baselines_refuse_wrappers_around_a_latent_env_and_honour_the_t
 
 
 # -- 4. LoLA's hyperparameters -------------------------------------------------------------
-@pytest.mark.parametrize("kwargs, name", [
-    ({"gamma": float("nan")}, "gamma"), ({"gamma": 1.5}, "gamma"), ({"gamma": 0.0}, "gamma"),
-    ({"learning_rate": float("inf")}, "learning_rate"), ({"learning_rate": -0.1}, "learning_rate"),
-    ({"learning_rate": lambda _: float("nan")}, "learning_rate"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"gamma": float("nan")}, "gamma"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"gamma": 0.0}, "gamma"),
+        ({"learning_rate": float("inf")}, "learning_rate"),
+        ({"learning_rate": -0.1}, "learning_rate"),
+        ({"learning_rate": lambda _: float("nan")}, "learning_rate"),
+    ],
+)
 def test_lola_refuses_hyperparameters_that_break_it(kwargs, name, bfm_path):
     with pytest.raises(ValueError, match=name):
         LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm_path), seed=0, **LOLA_TINY, **kwargs)
@@ -339,8 +404,14 @@ def run_command(main, argv, capsys) -> str:
 
 def test_cli_bad_numbers_are_refused_before_the_data_is_read(tmp_path, capsys):
     base = ["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "run")]
-    for flag, value in [("--checkpoint-every", "0"), ("--steps", "-5"), ("--eval-every", "0"), ("--log-every", "0"),
-                        ("--eval-episodes", "0"), ("--max-episodes", "0")]:
+    for flag, value in [
+        ("--checkpoint-every", "0"),
+        ("--steps", "-5"),
+        ("--eval-every", "0"),
+        ("--log-every", "0"),
+        ("--eval-episodes", "0"),
+        ("--max-episodes", "0"),
+    ]:
         argv = [*base, "--steps", "10", flag, value] if flag != "--steps" else [*base, flag, value]
         err = run_command(train_main, argv, capsys)
         assert flag in err and len(err.strip().splitlines()) == 1  # one line, not argparse's usage block
@@ -348,8 +419,18 @@ def test_cli_bad_numbers_are_refused_before_the_data_is_read(tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line_unless_debug(tmp_path, capsys):
-    argv = ["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(tmp_path / "none"), "--steps", "10",
-            "--out", str(tmp_path / "run")]
+    argv = [
+        "--model",
+        "fb",
+        "--domain",
+        "pointmass_maze",
+        "--dataset",
+        str(tmp_path / "none"),
+        "--steps",
+        "10",
+        "--out",
+        str(tmp_path / "run"),
+    ]
     err = run_command(train_main, argv, capsys)
     assert len(err.strip().splitlines()) == 1 and "none" in err and "--debug" in err
     from sb3_latent.cli import run_cli
@@ -358,13 +439,18 @@ def test_cli_errors_are_one_line_unless_debug(tmp_path, capsys):
         run_cli(train_main, [*argv, "--debug"])
 
 
-@pytest.mark.parametrize("module, argv", [
-    ("sb3_latent.bfm.export", ["{tmp}/no_checkpoint", "{tmp}/out"]),
-    ("sb3_latent.data.coverage", ["{tmp}/no_dataset"]),
-    ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "1", "--out", "{tmp}",
-                                 "--start", "uniform"]),
-    ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "-1", "--out", "{tmp}"]),
-])
+@pytest.mark.parametrize(
+    "module, argv",
+    [
+        ("sb3_latent.bfm.export", ["{tmp}/no_checkpoint", "{tmp}/out"]),
+        ("sb3_latent.data.coverage", ["{tmp}/no_dataset"]),
+        (
+            "sb3_latent.data.collect",
+            ["--domain", "walker", "--explorer", "random", "--episodes", "1", "--out", "{tmp}", "--start", "uniform"],
+        ),
+        ("sb3_latent.data.collect", ["--domain", "walker", "--explorer", "random", "--episodes", "-1", "--out", "{tmp}"]),
+    ],
+)
 def test_package_clis_print_one_line_and_exit_2(module, argv, tmp_path, capsys):
     import importlib
 
@@ -398,8 +484,12 @@ def test_a_benchmark_cli_prints_one_line_and_exits_2(tmp_path, capsys):
 
 
 def test_the_real_entry_point_exits_2_without_a_traceback(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "sb3_latent.bfm.export", str(tmp_path / "none"), str(tmp_path / "out")],
-                            capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_latent.bfm.export", str(tmp_path / "none"), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("sb3_latent.bfm.export: error:")
 

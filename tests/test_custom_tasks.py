@@ -115,7 +115,7 @@ def small_fb(domain: str, seed: int = 0) -> FBModel:
     for _ in range(25):
         action = rng.uniform(-1, 1, size=envs.action_space.shape).astype(np.float32)
         next_obs, *_ = envs.step(action)
-        for name, value in zip(InferenceBuffer.field_names(), (obs, action, next_obs, envs.get_state())):
+        for name, value in zip(InferenceBuffer.field_names(), (obs, action, next_obs, envs.get_state()), strict=False):
             rows[name].append(value)
         obs = next_obs
     envs.close()
@@ -135,7 +135,7 @@ def test_zero_shot_lola_rela_and_a_baseline_take_the_task(domain):
     buffer = bfm.inference_buffer
     physics = gym.make(env_id(domain, NAME)).unwrapped.physics
     expected = []
-    for state, action in zip(buffer.next_physics, buffer.action):
+    for state, action in zip(buffer.next_physics, buffer.action, strict=False):
         with physics.reset_context():
             physics.set_state(state)
             physics.set_control(action)
@@ -274,9 +274,26 @@ def run(*args: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
 
 def test_the_zoo_cli_imports_the_user_module(user_module, tmp_path):
     latent = "sb3_latent/pointmass_maze-cli_gap-latent-v0"
-    train = ["-m", "sb3_latent.train", "--algo", "lola", "--env", latent, "-n", "40", "--eval-freq", "-1", "-f", "logs",
-             "--env-kwargs", f"bfm:'{tmp_path / 'bfm'}'", "-params", "n_trajectories:2", "n_latents_per_state:2",
-             "lookahead_horizon:10"]
+    train = [
+        "-m",
+        "sb3_latent.train",
+        "--algo",
+        "lola",
+        "--env",
+        latent,
+        "-n",
+        "40",
+        "--eval-freq",
+        "-1",
+        "-f",
+        "logs",
+        "--env-kwargs",
+        f"bfm:'{tmp_path / 'bfm'}'",
+        "-params",
+        "n_trajectories:2",
+        "n_latents_per_state:2",
+        "lookahead_horizon:10",
+    ]
     result = run(*train, cwd=tmp_path, env=user_module)
     assert result.returncode != 0 and "not found in gym registry" in result.stderr  # without the module
     result = run(*train, "--gym-packages", "my_rewards", cwd=tmp_path, env=user_module)
@@ -299,8 +316,15 @@ def test_a_grid_run_imports_the_user_module_first(tmp_path, monkeypatch):
         raise Built  # the run itself is the Ray test's
 
     monkeypatch.setattr(adaptation, "build_model", build_model)
-    spec = adaptation.RunSpec(bfm="unused", task="sb3_latent/pointmass_maze-grid_gap-v0", algo="lola", seed=0,
-                              episodes=1, eval_every=1, eval_episodes=2)
+    spec = adaptation.RunSpec(
+        bfm="unused",
+        task="sb3_latent/pointmass_maze-grid_gap-v0",
+        algo="lola",
+        seed=0,
+        episodes=1,
+        eval_every=1,
+        eval_episodes=2,
+    )
     with pytest.raises(ValueError, match="grid_gap"):
         adaptation.run_one(spec)
     with pytest.raises(Built):
@@ -311,8 +335,26 @@ def test_a_grid_run_imports_the_user_module_first(tmp_path, monkeypatch):
 def test_the_ray_grid_workers_import_the_user_module(user_module, tmp_path):
     """The driver's import alone would not register the task in the Ray workers."""
     out = tmp_path / "grid"
-    grid = ["--gym-packages", "my_rewards", "--bfm", str(tmp_path / "bfm"), "--algos", "lola", "--tasks", "cli_gap",
-            "--seeds", "1", "--episodes", "1", "--eval-every", "1", "--eval-episodes", "2", "--set", "lookahead_horizon=10"]
+    grid = [
+        "--gym-packages",
+        "my_rewards",
+        "--bfm",
+        str(tmp_path / "bfm"),
+        "--algos",
+        "lola",
+        "--tasks",
+        "cli_gap",
+        "--seeds",
+        "1",
+        "--episodes",
+        "1",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--set",
+        "lookahead_horizon=10",
+    ]
     result = run(str(ROOT / "benchmarks" / "adaptation.py"), *grid, "--out", str(out), "--ray", cwd=tmp_path, env=user_module)
     assert result.returncode == 0, result.stderr[-3000:]
     rows = (out / "runs.csv").read_text().splitlines()

@@ -60,7 +60,7 @@ def test_round_trip(tmp_path: Path) -> None:
     paths = [write_episode(directory, episode, idx=idx, timestamp="20250101T000000") for idx, episode in enumerate(episodes)]
     assert [path.name for path in paths] == ["20250101T000000_0_5.npz", "20250101T000000_1_7.npz"]
 
-    for path, episode in zip(paths, episodes):
+    for path, episode in zip(paths, episodes, strict=False):
         read = read_episode(path)
         for key, value in raw_arrays(episode).items():
             np.testing.assert_array_equal(getattr(read, key), value)
@@ -254,7 +254,17 @@ def test_make_explorer_unknown() -> None:
 def test_collect_cli_resumes(tmp_path: Path) -> None:
     from sb3_latent.data.collect import main
 
-    args = ["--domain", "pointmass_maze", "--explorer", "hold", "--out", str(tmp_path), "--episode-length", "20", "--no-progress"]
+    args = [
+        "--domain",
+        "pointmass_maze",
+        "--explorer",
+        "hold",
+        "--out",
+        str(tmp_path),
+        "--episode-length",
+        "20",
+        "--no-progress",
+    ]
     first = main([*args, "--episodes", "2"])
     directory = tmp_path / "point_mass_maze" / "hold" / "buffer"
     assert sorted(path.name.split("_", 1)[1] for path in directory.iterdir()) == ["0_20.npz", "1_20.npz"]
@@ -304,7 +314,9 @@ def test_collect_batched_rnd_writes_whole_rounds_and_resumes(tmp_path: Path) -> 
     from sb3_latent.data.collect import CollectConfig, collect
 
     def config(episodes: int) -> CollectConfig:
-        return CollectConfig(domain="walker", explorer="rnd", episodes=episodes, out=tmp_path, episode_length=15, n_envs=3, train_freq=1)
+        return CollectConfig(
+            domain="walker", explorer="rnd", episodes=episodes, out=tmp_path, episode_length=15, n_envs=3, train_freq=1
+        )
 
     first = collect(config(5), progress=False)
     assert len(first.files) == 5 and first.existing == 0

@@ -315,12 +315,8 @@ def test_quadruped_stand_and_jump_rewards():
     assert _reward_at("quadruped", "stand", {("qpos", "root"): [0, 0, 1, 0, 1, 0, 0]})[0] == pytest.approx(0.0)
     _, physics = _reward_at("quadruped", "jump")
     offset = physics.named.data.qpos["root"][2] - physics.named.data.subtree_com["torso"][2]
-    assert _reward_at("quadruped", "jump", {("qpos", "root"): [0, 0, 1.5 + offset, 1, 0, 0, 0]})[0] == pytest.approx(
-        1.0
-    )
-    assert _reward_at("quadruped", "jump", {("qpos", "root"): [0, 0, 0.5 + offset, 1, 0, 0, 0]})[0] == pytest.approx(
-        0.75
-    )
+    assert _reward_at("quadruped", "jump", {("qpos", "root"): [0, 0, 1.5 + offset, 1, 0, 0, 0]})[0] == pytest.approx(1.0)
+    assert _reward_at("quadruped", "jump", {("qpos", "root"): [0, 0, 0.5 + offset, 1, 0, 0, 0]})[0] == pytest.approx(0.75)
     reward = _reward_at("quadruped", "jump", {("qpos", "root"): [0, 0, 1.5 + offset, *sideways]})[0]
     assert reward == pytest.approx(0.5)
 

@@ -80,12 +80,19 @@ def test_gram_forms_of_the_losses_match_the_n_by_n_forms():
     backward = torch.randn(n, d, dtype=torch.float64, requires_grad=True)
     target_m, discount = torch.randn(n, n, dtype=torch.float64), torch.rand(n, dtype=torch.float64)
     for fast, literal in (
-        (fb_loss_terms(forward, backward, target_m, discount), _loss_terms_by_the_n_by_n_measure(forward, backward, target_m, discount)),
+        (
+            fb_loss_terms(forward, backward, target_m, discount),
+            _loss_terms_by_the_n_by_n_measure(forward, backward, target_m, discount),
+        ),
         ((orthonormality_loss(backward),), (_orthonormality_by_the_n_by_n_covariance(backward),)),
     ):
-        for a, b in zip(fast, literal):
+        for a, b in zip(fast, literal, strict=False):
             torch.testing.assert_close(a, b)
-            for grad_a, grad_b in zip(torch.autograd.grad(a, (forward, backward), retain_graph=True, allow_unused=True), torch.autograd.grad(b, (forward, backward), retain_graph=True, allow_unused=True)):
+            for grad_a, grad_b in zip(
+                torch.autograd.grad(a, (forward, backward), retain_graph=True, allow_unused=True),
+                torch.autograd.grad(b, (forward, backward), retain_graph=True, allow_unused=True),
+                strict=False,
+            ):
                 if grad_a is None:
                     assert grad_b is None
                 else:
@@ -107,5 +114,5 @@ def test_gram_form_gradients_stay_accurate_in_fp32_when_the_td_residual_is_small
         offdiag, _ = fb_loss_terms(f, b, target_m.to(dtype), discount.to(dtype))
         return [g.double() for g in torch.autograd.grad(offdiag, (f, b))]
 
-    for exact, fp32 in zip(offdiag_gradients(torch.float64), offdiag_gradients(torch.float32)):
+    for exact, fp32 in zip(offdiag_gradients(torch.float64), offdiag_gradients(torch.float32), strict=False):
         assert ((fp32 - exact).norm() / exact.norm()).item() < 1e-3

@@ -12,12 +12,10 @@ from sb3_latent.bfm import (
     CheckpointError,
     HILPConfig,
     HILPModel,
-    HILPTrainer,
     InferenceBuffer,
     OfflineReplay,
     PSMConfig,
     PSMModel,
-    PSMTrainer,
     infer_task_z,
     load_bfm,
     load_pretrained,
@@ -132,7 +130,9 @@ def test_checkpoint_round_trip(trained, data, tmp_path):
     obs, action = data["observation"][:16], data["action"][:16]
     z = model.sample_z(16, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(loaded.act(obs, z), model.act(obs, z), rtol=0, atol=0)
-    torch.testing.assert_close(loaded.successor_features(obs, action, z), model.successor_features(obs, action, z), rtol=0, atol=0)
+    torch.testing.assert_close(
+        loaded.successor_features(obs, action, z), model.successor_features(obs, action, z), rtol=0, atol=0
+    )
     torch.testing.assert_close(loaded.features(obs), model.features(obs), rtol=0, atol=0)
     np.testing.assert_array_equal(loaded.inference_buffer.next_observation, data["next_observation"])
 

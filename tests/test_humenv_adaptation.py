@@ -32,7 +32,7 @@ def _buffer(steps: int = 40) -> InferenceBuffer:
     for _ in range(steps):
         action = rng.uniform(-1, 1, size=69).astype(np.float32)
         next_obs, *_ = env.step(action)
-        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state())):
+        for name, value in zip(rows, (obs, action, next_obs, env.unwrapped.get_state()), strict=False):
             rows[name].append(value)
         obs = next_obs
     return InferenceBuffer(**{name: np.stack(value) for name, value in rows.items()})

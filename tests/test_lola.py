@@ -76,8 +76,15 @@ def test_learn_counts_every_rollout_step_and_logs(env, tmp_path):
     assert not torch.equal(model.policy.mu.detach(), mu_before)
     np.testing.assert_allclose(model.policy.mu.norm().item(), math.sqrt(8), rtol=1e-5)
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
-    for key in ("adaptation/cos_sim_zr", "adaptation/z_norm", "lola/lookahead_return_mean", "lola/rloo_advantage_std",
-                "lola/skipped_updates", "time/fps", "time/total_timesteps"):
+    for key in (
+        "adaptation/cos_sim_zr",
+        "adaptation/z_norm",
+        "lola/lookahead_return_mean",
+        "lola/rloo_advantage_std",
+        "lola/skipped_updates",
+        "time/fps",
+        "time/total_timesteps",
+    ):
         assert key in header
 
 

@@ -14,7 +14,18 @@ from sb3_latent.bfm.pretrained import export_model
 from sb3_latent.bfm.train import main
 from sb3_latent.data.collect import CollectConfig, collect
 
-TINY = ["--set", "z_dim=8", "--set", "hidden_dim=32", "--set", "embedding_dim=16", "--set", "backward_hidden_dim=32", "--set", "batch_size=32"]
+TINY = [
+    "--set",
+    "z_dim=8",
+    "--set",
+    "hidden_dim=32",
+    "--set",
+    "embedding_dim=16",
+    "--set",
+    "backward_hidden_dim=32",
+    "--set",
+    "batch_size=32",
+]
 
 
 @pytest.fixture(scope="module")
@@ -25,11 +36,32 @@ def dataset(tmp_path_factory) -> Path:
 
 
 def train(dataset: Path, out: Path, steps: int, *extra: str) -> None:
-    main([
-        "--model", "fb", "--domain", "pointmass_maze", "--dataset", str(dataset), "--steps", str(steps), "--out", str(out),
-        "--checkpoint-every", "20", "--eval-every", "20", "--eval-tasks", "reach_top_left,loop", "--eval-episodes", "2",
-        "--log-every", "10", *TINY, *extra,
-    ])
+    main(
+        [
+            "--model",
+            "fb",
+            "--domain",
+            "pointmass_maze",
+            "--dataset",
+            str(dataset),
+            "--steps",
+            str(steps),
+            "--out",
+            str(out),
+            "--checkpoint-every",
+            "20",
+            "--eval-every",
+            "20",
+            "--eval-tasks",
+            "reach_top_left,loop",
+            "--eval-episodes",
+            "2",
+            "--log-every",
+            "10",
+            *TINY,
+            *extra,
+        ]
+    )
 
 
 def test_train_resume_and_export(dataset, tmp_path):
@@ -40,7 +72,12 @@ def test_train_resume_and_export(dataset, tmp_path):
     assert len(model.inference_buffer) == 600
     with (out / "zero_shot.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [(r["updates"], r["task"]) for r in rows] == [("20", "reach_top_left"), ("20", "loop"), ("40", "reach_top_left"), ("40", "loop")]
+    assert [(r["updates"], r["task"]) for r in rows] == [
+        ("20", "reach_top_left"),
+        ("20", "loop"),
+        ("40", "reach_top_left"),
+        ("40", "loop"),
+    ]
     assert list((out / "logs").glob("events.out.tfevents.*")), "no TensorBoard log"
     assert "train/fb_loss" in (out / "logs" / "progress.csv").read_text().splitlines()[0]
     assert (out / "command.txt").read_text().startswith("python -m sb3_latent.bfm.train")
@@ -61,7 +98,10 @@ def test_train_resume_and_export(dataset, tmp_path):
     shipped = export_model(out / "checkpoint", tmp_path / "frozen")
     assert sorted(p.name for p in shipped.iterdir()) == ["config.json", "inference_buffer.safetensors", "model.safetensors"]
     # A smaller inference buffer: rows of the checkpoint's, the weights and the whitening unchanged.
-    full, small = load_bfm(out / "checkpoint"), load_bfm(export_model(out / "checkpoint", tmp_path / "small", inference_buffer_size=100))
+    full, small = (
+        load_bfm(out / "checkpoint"),
+        load_bfm(export_model(out / "checkpoint", tmp_path / "small", inference_buffer_size=100)),
+    )
     assert len(small.inference_buffer) == 100
     rows = {row.tobytes() for row in full.inference_buffer.next_physics}
     assert all(row.tobytes() in rows for row in small.inference_buffer.next_physics)
@@ -84,7 +124,18 @@ def test_bad_arguments_are_named(dataset, tmp_path):
     with pytest.raises(SystemExit, match="observations have 4 dims, expected 24 for domain walker"):
         main(["--model", "fb", "--domain", "walker", "--dataset", str(dataset), "--steps", "10", "--out", str(tmp_path / "d")])
     # A bad --device is named before the dataset is read (this one does not exist).
-    missing = ["--model", "fb", "--domain", "pointmass_maze", "--dataset", str(tmp_path / "no_data"), "--steps", "10", "--out", str(tmp_path / "e")]
+    missing = [
+        "--model",
+        "fb",
+        "--domain",
+        "pointmass_maze",
+        "--dataset",
+        str(tmp_path / "no_data"),
+        "--steps",
+        "10",
+        "--out",
+        str(tmp_path / "e"),
+    ]
     with pytest.raises(SystemExit, match="--device 'gpu' is not usable here"):
         main([*missing, "--device", "gpu"])
     if not torch.cuda.is_available():
@@ -176,7 +227,8 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     import argparse
 
     from sb3_latent.bfm.buffer import OfflineReplay
-    from sb3_latent.bfm.fb import FBModel as FB, FBTrainer
+    from sb3_latent.bfm.fb import FBModel as FB
+    from sb3_latent.bfm.fb import FBTrainer
     from sb3_latent.bfm.train import _restore, load_dataset
 
     parent = tmp_path / "parent"
@@ -199,7 +251,10 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     args = argparse.Namespace(domain="pointmass_maze", seed=0, compile=False, precision="fp32", device="cpu", steps=40)
     config = dataclasses.replace(exported.config, discount=0.998, lr_forward=1e-4)
     _, trainer = _restore(FB, FBTrainer, parent / "checkpoint", exported, config, args, replay)
-    assert trainer.num_updates == 20 and [g["lr"] for g in trainer.fb_optimizer.param_groups] == [1e-4, exported.config.lr_backward]
+    assert trainer.num_updates == 20 and [g["lr"] for g in trainer.fb_optimizer.param_groups] == [
+        1e-4,
+        exported.config.lr_backward,
+    ]
 
     with pytest.raises(SystemExit, match=r"not the architecture: \{'hidden_dim': \(32, 64\)\}"):
         train(dataset, tmp_path / "wider", 40, "--init-from", str(parent / "checkpoint"), "--set", "hidden_dim=64")

@@ -41,7 +41,8 @@ class FBAgent:
         from pretrain_speed import comparison_config
         print("a line the benchmark must keep out of its output")
         FBAgent.kwargs = kwargs
-        self.cfg = types.SimpleNamespace(train=types.SimpleNamespace(**{{"discount": None, "fb_pessimism_penalty": 0.0, "actor_pessimism_penalty": 0.5, **kwargs["train"]}}))
+        train = {{"discount": None, "fb_pessimism_penalty": 0.0, "actor_pessimism_penalty": 0.5, **kwargs["train"]}}
+        self.cfg = types.SimpleNamespace(train=types.SimpleNamespace(**train))
         self._model = _Model(kwargs["model"]["obs_dim"], kwargs["model"]["action_dim"], comparison_config())
 
     def update(self, replay_buffer, step):
@@ -60,7 +61,8 @@ import torch
 
 class _Model:
     def __init__(self):
-        self._forward_map, self._backward_map, self._actor = torch.nn.Linear(4, 8), torch.nn.Linear(4, 8), torch.nn.Linear(4, 2)
+        self._forward_map, self._backward_map = torch.nn.Linear(4, 8), torch.nn.Linear(4, 8)
+        self._actor = torch.nn.Linear(4, 2)
         self._obs_normalizer = torch.nn.Identity()
 
 class FBAgent:
@@ -116,7 +118,11 @@ def test_reference_is_asked_for_the_comparison_sizes_and_losses(pretrain_speed, 
     kwargs = sys.modules["metamotivo.fb.agent"].FBAgent.kwargs
     model, archi = kwargs["model"], kwargs["model"]["archi"]
     assert (model["obs_dim"], model["action_dim"], model["norm_obs"], archi["z_dim"]) == (4, 2, False, config.z_dim)
-    assert (archi["f"]["hidden_dim"], archi["f"]["num_parallel"], archi["actor"]["hidden_dim"]) == (config.hidden_dim, 2, config.hidden_dim)
+    assert (archi["f"]["hidden_dim"], archi["f"]["num_parallel"], archi["actor"]["hidden_dim"]) == (
+        config.hidden_dim,
+        2,
+        config.hidden_dim,
+    )
     assert (archi["b"]["hidden_dim"], archi["b"]["hidden_layers"]) == (config.backward_hidden_dim, config.backward_layers)
     # Its pessimism penalties weigh |head_1 - head_2|, ours half of it.
     assert kwargs["train"] == {

@@ -1,4 +1,3 @@
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -40,7 +39,7 @@ def test_relabel_reproduces_online_rewards(id):
         # Starts all over the maze, so that every task scores some of the states.
         runs = [_online_trajectory(id, 100, seed, start="uniform") for seed in range(6)]
         runs.append(_good_pointmass_steps(id))
-        states, actions, rewards = (np.concatenate(parts) for parts in zip(*runs))
+        states, actions, rewards = (np.concatenate(parts) for parts in zip(*runs, strict=False))
     else:
         states, actions, rewards = _online_trajectory(id, 40, seed=0)
     relabelled = relabel(id, states, actions)

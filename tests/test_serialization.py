@@ -56,8 +56,14 @@ def latent_env(tiny_fb_path):
 
 
 def test_lola_and_rela_zips_hold_no_pickle_and_round_trip(latent_env, tmp_path, make_tiny_fb):
-    lola = LoLA("BFMPolicy", latent_env, seed=0, learning_rate=LinearSchedule(0.1, 0.01, 0.5),
-                policy_kwargs={"optimizer_class": torch.optim.SGD}, **TINY)
+    lola = LoLA(
+        "BFMPolicy",
+        latent_env,
+        seed=0,
+        learning_rate=LinearSchedule(0.1, 0.01, 0.5),
+        policy_kwargs={"optimizer_class": torch.optim.SGD},
+        **TINY,
+    )
     lola.learn(40)
     lola.save(tmp_path / "lola.zip")
     rela = ReLA("BFMPolicy", ENV_ID, bfm=make_tiny_fb(), action_noise=NormalActionNoise(np.zeros(2), 0.3 * np.ones(2)), **FAST)

@@ -43,7 +43,9 @@ def test_every_latent_id_builds_with_no_argument(domain):
 @pytest.mark.parametrize("domain", LOCOMOTION)
 def test_lola_and_rela_run_on_the_default_model(domain, tmp_path):
     task = TASKS[domain][0]
-    lola = LoLA("BFMPolicy", latent_env_id(domain, task), n_trajectories=4, n_latents_per_state=2, lookahead_horizon=10, seed=0)
+    lola = LoLA(
+        "BFMPolicy", latent_env_id(domain, task), n_trajectories=4, n_latents_per_state=2, lookahead_horizon=10, seed=0
+    )
     lola.learn(200)
     assert lola.num_timesteps >= 200 and np.all(np.isfinite(lola.policy.mu.detach().numpy()))
     rela = ReLA("BFMPolicy", env_id(domain, task), batch_size=32, seed=0)

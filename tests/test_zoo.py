@@ -121,28 +121,73 @@ class _FirstChoiceTrial:
 def test_train_and_enjoy_lola_through_the_zoo(tiny_fb_path, tmp_path, make_tiny_fb):
     bfm = f"bfm:'{tiny_fb_path}'"
     tiny = ["n_trajectories:4", "n_latents_per_state:2", "lookahead_horizon:10"]
-    result = zoo("sb3_latent.train", "--algo", "lola", "--env", LATENT, "-n", "80", "--eval-freq", "-1", "-f", "logs",
-                 "--env-kwargs", bfm, "-params", *tiny, cwd=tmp_path)
+    result = zoo(
+        "sb3_latent.train",
+        "--algo",
+        "lola",
+        "--env",
+        LATENT,
+        "-n",
+        "80",
+        "--eval-freq",
+        "-1",
+        "-f",
+        "logs",
+        "--env-kwargs",
+        bfm,
+        "-params",
+        *tiny,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     run_dir = tmp_path / "logs" / "lola" / f"{LATENT.replace('/', '-')}_1"
     model = LoLA.load(run_dir / f"{LATENT.replace('/', '-')}.zip")
     assert model.lookahead_horizon == 10
     assert model.lr_schedule(1.0) == yaml.safe_load((ZOO_HYPERPARAMS_DIR / "lola.yml").read_text())["default"]["learning_rate"]
-    result = zoo("sb3_latent.enjoy", "--algo", "lola", "--env", LATENT, "-f", "logs", "-n", "50", "--no-render",
-                 "--env-kwargs", bfm, cwd=tmp_path)
+    result = zoo(
+        "sb3_latent.enjoy",
+        "--algo",
+        "lola",
+        "--env",
+        LATENT,
+        "-f",
+        "logs",
+        "-n",
+        "50",
+        "--no-render",
+        "--env-kwargs",
+        bfm,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     # Replayed on another BFM, the latent means nothing: enjoy's load gets the test env and refuses it.
     other = tmp_path / "other_bfm"
     make_tiny_fb(seed=1).save(other)
-    result = zoo("sb3_latent.enjoy", "--algo", "lola", "--env", LATENT, "-f", "logs", "-n", "50", "--no-render",
-                 "--env-kwargs", f"bfm:'{other}'", cwd=tmp_path)
+    result = zoo(
+        "sb3_latent.enjoy",
+        "--algo",
+        "lola",
+        "--env",
+        LATENT,
+        "-f",
+        "logs",
+        "-n",
+        "50",
+        "--no-render",
+        "--env-kwargs",
+        f"bfm:'{other}'",
+        cwd=tmp_path,
+    )
     assert result.returncode != 0 and "is not the one this model was adapted on" in result.stderr, result.stderr[-3000:]
 
 
-@pytest.mark.parametrize("algo, env, message", [
-    *((algo, TASK, "searches the latent space") for algo in sorted(LATENT_ACTION_ALGOS)),
-    ("rela", LATENT, "acts with env actions"),
-])
+@pytest.mark.parametrize(
+    "algo, env, message",
+    [
+        *((algo, TASK, "searches the latent space") for algo in sorted(LATENT_ACTION_ALGOS)),
+        ("rela", LATENT, "acts with env actions"),
+    ],
+)
 def test_the_zoo_refuses_an_env_id_of_the_wrong_kind(algo, env, message, tmp_path):
     """Without the check rl-zoo3 falls back on the YAML's ``default`` entry: TD3-z would train
     plain TD3 on the env actions."""
@@ -151,18 +196,58 @@ def test_the_zoo_refuses_an_env_id_of_the_wrong_kind(algo, env, message, tmp_pat
 
 
 def test_train_rela_through_the_zoo(tiny_fb_path, tmp_path):
-    result = zoo("sb3_latent.train", "--algo", "rela", "--env", TASK, "-n", "60", "--eval-freq", "-1", "-f", "logs",
-                 "-params", f"bfm:'{tiny_fb_path}'", "batch_size:16", cwd=tmp_path)
+    result = zoo(
+        "sb3_latent.train",
+        "--algo",
+        "rela",
+        "--env",
+        TASK,
+        "-n",
+        "60",
+        "--eval-freq",
+        "-1",
+        "-f",
+        "logs",
+        "-params",
+        f"bfm:'{tiny_fb_path}'",
+        "batch_size:16",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "logs" / "rela" / f"{TASK.replace('/', '-')}_1" / f"{TASK.replace('/', '-')}.zip").is_file()
 
 
 def test_optuna_sweep_with_shared_storage(tiny_fb_path, tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
-    result = zoo("sb3_latent.train", "--algo", "lola", "--env", LATENT, "-n", "80", "-optimize", "--n-trials", "2",
-                 "--n-evaluations", "1", "--eval-episodes", "1", "--storage", storage, "--study-name", "lola_test",
-                 "--env-kwargs", f"bfm:'{tiny_fb_path}'", "-params", "n_trajectories:4", "n_latents_per_state:2",
-                 "-f", "logs", "--no-optim-plots", cwd=tmp_path)
+    result = zoo(
+        "sb3_latent.train",
+        "--algo",
+        "lola",
+        "--env",
+        LATENT,
+        "-n",
+        "80",
+        "-optimize",
+        "--n-trials",
+        "2",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--storage",
+        storage,
+        "--study-name",
+        "lola_test",
+        "--env-kwargs",
+        f"bfm:'{tiny_fb_path}'",
+        "-params",
+        "n_trajectories:4",
+        "n_latents_per_state:2",
+        "-f",
+        "logs",
+        "--no-optim-plots",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     import optuna
 

@@ -50,7 +50,12 @@ class ZeroShotTD3Policy(TD3Policy):
 
     def make_actor(self, features_extractor: Any = None) -> BFMActor:
         return BFMActor(
-            self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+            self.observation_space,
+            self.action_space,
+            self.z_dim,
+            self.actor_hidden_dim,
+            self.actor_embedding_dim,
+            self.actor_arch,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

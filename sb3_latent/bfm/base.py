@@ -205,7 +205,9 @@ class BaseBFM(nn.Module, abc.ABC):
         """The actions of a batch as a tensor, ``[batch, action_dim]``, or a clear error."""
         action = self._as_tensor(action)
         if action.shape != (batch, self.action_dim):
-            raise ValueError(f"action has shape {tuple(action.shape)}: expected [{batch}, {self.action_dim}] (one per observation)")
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}: expected [{batch}, {self.action_dim}] (one per observation)"
+            )
         return action
 
     def _z(self, z: TensorLike, batch: int) -> torch.Tensor:
@@ -214,7 +216,9 @@ class BaseBFM(nn.Module, abc.ABC):
         if z.dim() == 2 and len(z) == 1:  # [1, d] broadcasts over the batch like [d]
             z = z[0]
         if z.shape[-1:] != (self.z_dim,) or z.dim() > 2 or (z.dim() == 2 and len(z) != batch):
-            raise ValueError(f"z has shape {tuple(z.shape)}: expected [{self.z_dim}] (one latent for the batch) or [{batch}, {self.z_dim}]")
+            raise ValueError(
+                f"z has shape {tuple(z.shape)}: expected [{self.z_dim}] (one latent for the batch) or [{batch}, {self.z_dim}]"
+            )
         return z
 
     def _rewards(self, reward: TensorLike, batch: int) -> torch.Tensor:
@@ -270,7 +274,9 @@ class BaseBFM(nn.Module, abc.ABC):
     def _reward_weights(self, reward_weights: TensorLike) -> torch.Tensor:
         w = self._as_tensor(reward_weights)
         if w.shape != (self.z_dim,):
-            raise ValueError(f"reward_weights has shape {tuple(w.shape)}: expected one vector of shape ({self.z_dim},) for the batch")
+            raise ValueError(
+                f"reward_weights has shape {tuple(w.shape)}: expected one vector of shape ({self.z_dim},) for the batch"
+            )
         return w
 
     def set_inference_buffer(self, buffer: InferenceBuffer) -> None:
@@ -288,7 +294,9 @@ class BaseBFM(nn.Module, abc.ABC):
         :param source: what to name as the model in the message (e.g. its checkpoint path).
         """
         if self.domain is not None and self.domain != domain:
-            raise ValueError(f"{source}: the BFM was trained on domain {self.domain!r}, but the task env {task_id} is {domain!r}")
+            raise ValueError(
+                f"{source}: the BFM was trained on domain {self.domain!r}, but the task env {task_id} is {domain!r}"
+            )
 
     def check_spaces(self, observation_space: Any, action_space: Any, source: str = "this model") -> None:
         """Raise a clear error if an env's observation or action space does not fit the model.
@@ -296,9 +304,13 @@ class BaseBFM(nn.Module, abc.ABC):
         :param source: what to name as the model in the message (e.g. its checkpoint path).
         """
         if observation_space.shape != (self.obs_dim,):
-            raise ValueError(f"{source}: obs_dim is {self.obs_dim} but the env's observations have shape {observation_space.shape}")
+            raise ValueError(
+                f"{source}: obs_dim is {self.obs_dim} but the env's observations have shape {observation_space.shape}"
+            )
         if action_space.shape != (self.action_dim,):
-            raise ValueError(f"{source}: action_dim is {self.action_dim} but the env's actions have shape {action_space.shape}")
+            raise ValueError(
+                f"{source}: action_dim is {self.action_dim} but the env's actions have shape {action_space.shape}"
+            )
 
     # -- checkpoints ---------------------------------------------------------------------
     def config_dict(self) -> dict[str, Any]:
@@ -462,12 +474,15 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
     if config["format_version"] != CHECKPOINT_FORMAT_VERSION:
         raise CheckpointError(
             f"{config_path}: field 'format_version' is {config['format_version']!r}, but sb3-latent "
-            f"{__version__} reads format {CHECKPOINT_FORMAT_VERSION} (written by package_version {config['package_version']!r})"
+            f"{__version__} reads format {CHECKPOINT_FORMAT_VERSION} (written by package_version "
+            f"{config['package_version']!r})"
         )
     for field, kind in (("kind", str), ("obs_dim", int), ("action_dim", int), ("z_dim", int), ("config", dict)):
         value = config[field]
         if not isinstance(value, kind) or isinstance(value, bool) or (kind is int and value < 1):
-            raise CheckpointError(f"{config_path}: field {field!r} is {value!r}, expected a{' positive' if kind is int else ''} {kind.__name__}")
+            raise CheckpointError(
+                f"{config_path}: field {field!r} is {value!r}, expected a{' positive' if kind is int else ''} {kind.__name__}"
+            )
     if config["kind"] not in _MODEL_KINDS:
         raise CheckpointError(f"{config_path}: field 'kind' is {config['kind']!r}, expected one of {sorted(_MODEL_KINDS)}")
     return config
@@ -491,15 +506,25 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     try:
         model_config = cls.config_class(**config["config"])
     except (TypeError, ValueError) as error:
-        raise CheckpointError(f"{path / CONFIG_FILE}: field 'config' does not fit {cls.config_class.__name__} ({error})") from error
+        raise CheckpointError(
+            f"{path / CONFIG_FILE}: field 'config' does not fit {cls.config_class.__name__} ({error})"
+        ) from error
     for field in dataclasses.fields(model_config):
         value, default = getattr(model_config, field.name), field.default
         expected = float if isinstance(default, float) else type(default)
-        if isinstance(default, (bool, int, float, str)) and not (isinstance(value, expected) or (expected is float and type(value) is int)):
-            raise CheckpointError(f"{path / CONFIG_FILE}: field 'config.{field.name}' is {value!r}, expected a {expected.__name__}")
+        if isinstance(default, (bool, int, float, str)) and not (
+            isinstance(value, expected) or (expected is float and type(value) is int)
+        ):
+            raise CheckpointError(
+                f"{path / CONFIG_FILE}: field 'config.{field.name}' is {value!r}, expected a {expected.__name__}"
+            )
     if model_config.z_dim != config["z_dim"]:
-        raise CheckpointError(f"{path / CONFIG_FILE}: field 'z_dim' is {config['z_dim']} but config.z_dim is {model_config.z_dim}")
-    model = cls(config["obs_dim"], config["action_dim"], model_config, domain=config.get("domain"), preset=config.get("preset"))
+        raise CheckpointError(
+            f"{path / CONFIG_FILE}: field 'z_dim' is {config['z_dim']} but config.z_dim is {model_config.z_dim}"
+        )
+    model = cls(
+        config["obs_dim"], config["action_dim"], model_config, domain=config.get("domain"), preset=config.get("preset")
+    )
     weights = read_safetensors(path / WEIGHTS_FILE, torch_tensors=True)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(weights))
@@ -510,7 +535,8 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
         if weights[key].shape != value.shape:
             raise CheckpointError(
                 f"{path / WEIGHTS_FILE}: tensor {key!r} has shape {tuple(weights[key].shape)}, expected {tuple(value.shape)} "
-                f"(from {CONFIG_FILE}: obs_dim={config['obs_dim']}, action_dim={config['action_dim']}, z_dim={config['z_dim']})"
+                f"(from {CONFIG_FILE}: obs_dim={config['obs_dim']}, action_dim={config['action_dim']}, "
+                f"z_dim={config['z_dim']})"
             )
     check_finite_tensors(weights, str(path / WEIGHTS_FILE))
     model.load_state_dict(weights)
@@ -555,5 +581,7 @@ def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
     if expected is None:
         warnings.warn(f"{file}: {CONFIG_FILE} records no SHA-256 for it (field 'sha256'): loaded unverified", stacklevel=2)
     elif file_sha256(file) != expected:
-        raise CheckpointError(f"{file}: its bytes differ from the SHA-256 recorded in {CONFIG_FILE} (damaged or changed since it was saved)")
+        raise CheckpointError(
+            f"{file}: its bytes differ from the SHA-256 recorded in {CONFIG_FILE} (damaged or changed since it was saved)"
+        )
     return tensors

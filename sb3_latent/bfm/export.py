@@ -10,7 +10,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", help="a checkpoint folder, e.g. runs/fb/checkpoint")
     parser.add_argument("out", help="where to write the frozen model, e.g. sb3_latent/pretrained/pointmass_maze_fb")
     parser.add_argument(
-        "--inference-buffer-size", type=int, default=None, metavar="N", help="keep N inference-buffer rows (uniform, seed 0) for a smaller folder"
+        "--inference-buffer-size",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep N inference-buffer rows (uniform, seed 0) for a smaller folder",
     )
     args = parser.parse_args(argv)
     print(f"exported to {export_model(args.checkpoint, args.out, args.inference_buffer_size)}")

@@ -98,7 +98,9 @@ class HILPTrainer(SFTrainer):
             "use_next": torch.rand(n, 1, generator=g, device=device) < self.model.config.next_goal_prob,
         }
 
-    def feature_losses(self, batch: TransitionBatch, goal_rows: torch.Tensor, use_next: torch.Tensor) -> dict[str, torch.Tensor]:
+    def feature_losses(
+        self, batch: TransitionBatch, goal_rows: torch.Tensor, use_next: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         """The Hilbert-representation value loss of Park et al. (2024), IQL-style:
 
         E[ l^tau( -1(s != g) + gamma_f 1(s != g) Vbar(s', g) - V(s, g) ) ] with
@@ -119,7 +121,9 @@ class HILPTrainer(SFTrainer):
         not_reached = (batch.obs != goal).any(-1).float()
         with torch.no_grad():
             target_obs, target_next, target_goal = self.target_features(torch.cat([batch.obs, batch.next_obs, goal])).split(n)
-            target = -not_reached * (1.0 + config.feature_discount * batch.discount * hilbert_distance(target_next, target_goal))
+            target = -not_reached * (
+                1.0 + config.feature_discount * batch.discount * hilbert_distance(target_next, target_goal)
+            )
             advantage = target + hilbert_distance(target_obs, target_goal)
         phi_obs, phi_goal = self.model.feature_net(torch.cat([batch.obs, goal])).split(n)
         value = -hilbert_distance(phi_obs, phi_goal)

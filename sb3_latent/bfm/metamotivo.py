@@ -420,7 +420,7 @@ class MetaMotivoModel(BaseBFM):
     def reward_weights(self, next_obs: TensorLike, reward: TensorLike) -> torch.Tensor:
         chunks = self._backward_chunks(next_obs)
         reward = self._rewards(reward, sum(len(chunk) for chunk in chunks))
-        total = sum(r.reshape(-1, 1).mul(b).sum(0) for r, b in zip(reward.split(INFERENCE_CHUNK), chunks))
+        total = sum(r.reshape(-1, 1).mul(b).sum(0) for r, b in zip(reward.split(INFERENCE_CHUNK), chunks, strict=False))
         return total / len(reward)
 
     def infer_z(self, next_obs: TensorLike, reward: TensorLike, temperature: float | None = None) -> torch.Tensor:
@@ -434,7 +434,9 @@ class MetaMotivoModel(BaseBFM):
         chunks = self._backward_chunks(next_obs)
         reward = self._rewards(reward, sum(len(chunk) for chunk in chunks))
         weighted = reward * torch.softmax(reward / temperature, dim=0)
-        return self.project_z(sum(w.reshape(-1, 1).mul(b).sum(0) for w, b in zip(weighted.split(INFERENCE_CHUNK), chunks)))
+        return self.project_z(
+            sum(w.reshape(-1, 1).mul(b).sum(0) for w, b in zip(weighted.split(INFERENCE_CHUNK), chunks, strict=False))
+        )
 
     def goal_z(self, goal_obs: TensorLike) -> torch.Tensor:
         """One latent per goal observation: project(B(g)), ``[batch, z_dim]``."""
@@ -688,7 +690,7 @@ def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_latent.bfm.metamotivo SOURCE --out FOLDER``: write a Meta Motivo model
     with ``--buffer-size`` rows of its inference buffer as one folder, ready for
     ``bfm=FOLDER`` (the latent envs, LoLA, ReLA, the zoo)."""
-    
+
     parser = ArgumentParser(description=main.__doc__.split("\n")[0].strip("`"))
     parser.add_argument("source", help="a Meta Motivo folder or a Hub id (e.g. facebook/metamotivo-S-1)")
     parser.add_argument(

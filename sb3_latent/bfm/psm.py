@@ -167,7 +167,11 @@ class PSMTrainer(SFTrainer):
         return {"decomposition": self.decomposition}
 
     def feature_noise(self, n: int) -> dict[str, torch.Tensor]:
-        return {"seeds": torch.randint(self.model.config.codebook_size, (n,), generator=self.generator, device=self.generator.device)}
+        return {
+            "seeds": torch.randint(
+                self.model.config.codebook_size, (n,), generator=self.generator, device=self.generator.device
+            )
+        }
 
     def feature_losses(self, batch: TransitionBatch, seeds: torch.Tensor) -> dict[str, torch.Tensor]:
         """FB's TD loss (:func:`~sb3_latent.bfm.fb.fb_loss_terms`) on the decomposition: for a
@@ -187,7 +191,13 @@ class PSMTrainer(SFTrainer):
         offdiag, diag = fb_loss_terms(forward.unsqueeze(0), varphi, target_m, config.discount * batch.discount)
         ortho = orthonormality_loss(varphi)
         loss = offdiag + diag + config.ortho_coef * ortho
-        return {"loss": loss, "psm_loss": loss.detach(), "psm_offdiag": offdiag.detach(), "psm_diag": diag.detach(), "ortho_loss": ortho.detach()}
+        return {
+            "loss": loss,
+            "psm_loss": loss.detach(),
+            "psm_offdiag": offdiag.detach(),
+            "psm_diag": diag.detach(),
+            "ortho_loss": ortho.detach(),
+        }
 
     def goal_latents(self, batch: TransitionBatch, next_features: torch.Tensor, goal_rows: torch.Tensor) -> torch.Tensor:
         return next_features[goal_rows]

@@ -85,7 +85,12 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--model", choices=sorted(MODELS), default="fb")
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--domain", required=True, help="task domain of the data, e.g. pointmass_maze")
-    parser.add_argument("--dataset", required=True, nargs="+", help="ExoRL-format buffer folder(s) (the .../buffer folders of the episode files)")
+    parser.add_argument(
+        "--dataset",
+        required=True,
+        nargs="+",
+        help="ExoRL-format buffer folder(s) (the .../buffer folders of the episode files)",
+    )
     parser.add_argument(
         "--steps", type=int_at_least(1), required=True, help="total gradient updates (a resumed run continues up to it)"
     )
@@ -95,19 +100,25 @@ def build_parser() -> ArgumentParser:
         "--init-from",
         default=None,
         metavar="CHECKPOINT",
-        help="start from another run's checkpoint (weights, targets, optimisers, random state, update count) with the --set changes; "
+        help="start from another run's checkpoint (weights, targets, optimisers, random state, update count) with the --set "
+        "changes; "
         "with --resume it is only read while OUT has no checkpoint yet",
     )
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config field"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the losses (faster after ~1 min of compiling)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="bf16: mixed-precision losses (autocast)")
+    parser.add_argument(
+        "--precision", choices=("fp32", "bf16"), default="fp32", help="bf16: mixed-precision losses (autocast)"
+    )
     parser.add_argument(
         "--matmul-precision",
         choices=("highest", "high", "medium"),
         default="highest",
-        help="torch.set_float32_matmul_precision: 'medium' lets fp32 matmuls run in bf16 on CPUs with AMX (faster, less precise)",
+        help="torch.set_float32_matmul_precision: 'medium' lets fp32 matmuls run in bf16 on CPUs with AMX (faster, less "
+        "precise)",
     )
     parser.add_argument("--threads", type=int_at_least(0), default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--checkpoint-every", type=int_at_least(1), default=5000)
@@ -137,14 +148,14 @@ def load_dataset(folders: list[str], max_episodes: int | None, domain: str | Non
         env.close()
     else:
         expected = {"observation": parts[0].observation.shape[1], "action": parts[0].action.shape[1]}
-    for folder, part in zip(folders, parts):
+    for folder, part in zip(folders, parts, strict=False):
         for name, width in expected.items():
             if getattr(part, name).shape[1] != width:
-                raise SystemExit(f"--dataset {folder}: {name}s have {getattr(part, name).shape[1]} dims, expected {width}"
-                                 + (f" for domain {domain}" if domain else f" as in {folders[0]}"))
-    return {
-        field.name: np.concatenate([getattr(p, field.name) for p in parts]) for field in dataclasses.fields(parts[0])
-    }
+                raise SystemExit(
+                    f"--dataset {folder}: {name}s have {getattr(part, name).shape[1]} dims, expected {width}"
+                    + (f" for domain {domain}" if domain else f" as in {folders[0]}")
+                )
+    return {field.name: np.concatenate([getattr(p, field.name) for p in parts]) for field in dataclasses.fields(parts[0])}
 
 
 def unused_name(path: Path) -> Path:
@@ -178,7 +189,15 @@ def _set_aside_rows_after(eval_file: Path, updates: int) -> None:
 
 #: Config fields that shape the networks: ``--init-from`` cannot change them.
 ARCHITECTURE_FIELDS = (
-    "z_dim", "hidden_dim", "embedding_dim", "backward_hidden_dim", "backward_layers", "feature_hidden_dim", "feature_layers", "codebook_size", "basis_dim",
+    "z_dim",
+    "hidden_dim",
+    "embedding_dim",
+    "backward_hidden_dim",
+    "backward_layers",
+    "feature_hidden_dim",
+    "feature_layers",
+    "codebook_size",
+    "basis_dim",
 )
 
 
@@ -187,24 +206,36 @@ RUN_FILE = "run.json"
 
 
 def _restore(
-    model_cls: type[BaseBFM], trainer_cls: type[BaseTrainer], checkpoint: Path, exported: BaseBFM, config: Any, args: argparse.Namespace, replay: OfflineReplay
+    model_cls: type[BaseBFM],
+    trainer_cls: type[BaseTrainer],
+    checkpoint: Path,
+    exported: BaseBFM,
+    config: Any,
+    args: argparse.Namespace,
+    replay: OfflineReplay,
 ) -> tuple[BaseBFM, BaseTrainer]:
     """A model built with ``config`` and its trainer, in the state saved in ``checkpoint``, which
     must have fewer updates than ``--steps``."""
     if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
         raise SystemExit(f"{checkpoint}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
-    model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(args.device)
+    model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset).to(
+        args.device
+    )
     trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
     try:
-        trainer.load_state_tensors(read_safetensors(checkpoint / TRAINER_FILE, torch_tensors=True), source=str(checkpoint / TRAINER_FILE))
+        trainer.load_state_tensors(
+            read_safetensors(checkpoint / TRAINER_FILE, torch_tensors=True), source=str(checkpoint / TRAINER_FILE)
+        )
     except (CheckpointError, ValueError) as error:
         raise SystemExit(str(error)) from error
     if args.steps <= trainer.num_updates:  # a resume or a fork that would train nothing
-        raise SystemExit(f"--steps {args.steps} is the total update count, and {checkpoint} already has {trainer.num_updates}: ask for more")
+        raise SystemExit(
+            f"--steps {args.steps} is the total update count, and {checkpoint} already has {trainer.num_updates}: ask for more"
+        )
     return model, trainer
 
 
-def run(args: argparse.Namespace, argv: list[str]) -> Path:
+def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the CLI's checks, in the order they run)
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
 
@@ -223,19 +254,26 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     if checkpoint_dir.exists() and not args.resume:
         raise SystemExit(f"{checkpoint_dir} exists: pass --resume to continue that run, or choose another --out")
     if args.init_from and Path(args.init_from).resolve() == checkpoint_dir.resolve():
-        raise SystemExit(f"--init-from {args.init_from} is OUT's own checkpoint: --resume alone continues it; give a fork another --out")
+        raise SystemExit(
+            f"--init-from {args.init_from} is OUT's own checkpoint: --resume alone continues it; give a fork another --out"
+        )
     # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
     init_from = Path(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
     if init_from is not None and not (init_from / TRAINER_FILE).is_file():
         if (init_from / "checkpoint" / TRAINER_FILE).is_file():
             what = f"is a run folder, not its checkpoint: pass {init_from / 'checkpoint'}"
         elif init_from.exists():
-            what = "has no trainer state (an exported model holds no optimiser or target state); give a run's checkpoint folder (RUN/checkpoint)"
+            what = (
+                "has no trainer state (an exported model holds no optimiser or target state); "
+                "give a run's checkpoint folder (RUN/checkpoint)"
+            )
         else:
             what = "does not exist; give a run's checkpoint folder (RUN/checkpoint)"
         raise SystemExit(f"--init-from: {init_from} {what}")
     # The run writes command.txt and config.json into OUT: never into a model's own folder.
-    if (out / "model.safetensors").exists() or (init_from is not None and init_from.resolve() in (out.resolve(), *out.resolve().parents)):
+    if (out / "model.safetensors").exists() or (
+        init_from is not None and init_from.resolve() in (out.resolve(), *out.resolve().parents)
+    ):
         raise SystemExit(f"--out {out} is a model's checkpoint folder (or inside one): choose a new folder for the run")
     if init_from is None and args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
         what = "has no trainer state (an exported model cannot be resumed)" if checkpoint_dir.exists() else "does not exist"
@@ -243,7 +281,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
 
     if args.domain not in TASKS:
         raise SystemExit(f"--domain {args.domain!r}: expected one of {sorted(TASKS)}")
-    tasks = list(TASKS[args.domain]) if args.eval_tasks == "all" else [] if args.eval_tasks == "none" else args.eval_tasks.split(",")
+    tasks = (
+        list(TASKS[args.domain])
+        if args.eval_tasks == "all"
+        else []
+        if args.eval_tasks == "none"
+        else args.eval_tasks.split(",")
+    )
     unknown = [t for t in tasks if t not in TASKS[args.domain]]
     if unknown:
         raise SystemExit(f"--eval-tasks: {unknown} are not tasks of {args.domain}; expected some of {TASKS[args.domain]}")
@@ -260,7 +304,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     data = load_dataset(args.dataset, args.max_episodes, args.domain)
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
     buffer = InferenceBuffer(
-        observation=data["observation"], action=data["action"], next_observation=data["next_observation"], next_physics=data["next_physics"]
+        observation=data["observation"],
+        action=data["action"],
+        next_observation=data["next_observation"],
+        next_physics=data["next_physics"],
     ).subsample(args.inference_buffer_size, seed=args.seed)
 
     datasets = [str(Path(folder).resolve()) for folder in args.dataset]
@@ -276,7 +323,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if recorded != datasets:
             raise SystemExit(f"--resume keeps the run's data: --dataset {datasets} differs from {recorded} ({out / RUN_FILE})")
         if exported.preset is not None and exported.preset != args.preset:
-            raise SystemExit(f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {checkpoint_dir}'s {exported.preset!r}")
+            raise SystemExit(
+                f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {checkpoint_dir}'s "
+                f"{exported.preset!r}"
+            )
         model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
     elif init_from is not None:
         try:
@@ -290,10 +340,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             if hasattr(config, name) and getattr(exported.config, name) != getattr(config, name)
         }
         if changed:
-            raise SystemExit(f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, asked)")
+            raise SystemExit(
+                f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, "
+                "asked)"
+            )
         if (exported.config.weight_ema > 0) != (config.weight_ema > 0):
             # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
-            raise SystemExit(f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight average on or off; keep it > 0 or 0")
+            raise SystemExit(
+                f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight "
+                "average on or off; keep it > 0 or 0"
+            )
         model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
@@ -306,7 +362,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     # its CSV log (SB3's CSV writer truncates the file it opens), moved aside under this run's first update.
     earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else ""
     if init_from is not None:
-        earlier += f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n"
+        earlier += (
+            f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n"
+        )
     elif trainer.num_updates:
         earlier = (earlier or "# (no command.txt was found)\n") + f"# resumed at {trainer.num_updates} updates:\n"
     elif earlier:

@@ -201,7 +201,11 @@ class BaseTrainer(abc.ABC):
         the run goes on, with random draws of its own. Checkpoints from before the device was
         recorded count as made on this device."""
         state = tensors["generator_state"]
-        saved_device = bytes(tensors["generator_device"].tolist()).decode() if "generator_device" in tensors else self.generator.device.type
+        saved_device = (
+            bytes(tensors["generator_device"].tolist()).decode()
+            if "generator_device" in tensors
+            else self.generator.device.type
+        )
         if saved_device == self.generator.device.type:
             self.generator.set_state(state)
             return
@@ -236,7 +240,9 @@ class BaseTrainer(abc.ABC):
                 lacking = {index: sorted(fields - set(entry)) for index, entry in state.items() if set(entry) != fields}
                 n_params = sum(len(group["params"]) for group in optimizer.param_groups)
                 if lacking or (state and len(state) != n_params):
-                    raise ValueError(f"optimiser {name!r}: state of {len(state)} of its {n_params} parameters, lacking {lacking}")
+                    raise ValueError(
+                        f"optimiser {name!r}: state of {len(state)} of its {n_params} parameters, lacking {lacking}"
+                    )
                 optimizer.load_state_dict({"state": state, "param_groups": optimizer.state_dict()["param_groups"]})
             self._restore_generator(tensors, source)
             self.num_updates = int(tensors["num_updates"])

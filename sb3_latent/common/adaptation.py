@@ -202,7 +202,12 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         return super()._sample_action(0, action_noise, n_envs)  # type: ignore[misc]
 
     def _store_transition(
-        self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: Any, reward: np.ndarray, dones: np.ndarray,
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
         """SB3's, except that a step whose observations, actions or rewards are not all finite

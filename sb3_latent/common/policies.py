@@ -65,7 +65,8 @@ class BFMActor(BasePolicy):
         if actor_arch is None and (hidden_dim is None or embedding_dim is None):
             raise ValueError(
                 "BFMActor copies a BFM actor of the paper's architecture (ActorNetwork) or one with an actor_arch(): "
-                "this BFM has neither, so its actor's weights cannot be trained (adapt='actor', TD3(I)); adapt its latent z instead"
+                "this BFM has neither, so its actor's weights cannot be trained (adapt='actor', TD3(I)); adapt its latent z "
+                "instead"
             )
         super().__init__(observation_space, action_space, squash_output=True)
         self.z_dim, self.hidden_dim, self.embedding_dim, self.actor_arch = z_dim, hidden_dim, embedding_dim, actor_arch

@@ -76,7 +76,9 @@ class CollectConfig:
         if self.domain not in sb3_latent.envs.TASKS:
             raise ValueError(f"Unknown domain {self.domain!r}; choose one of {sorted(sb3_latent.envs.TASKS)}")
         if self.task is not None and self.task not in sb3_latent.envs.TASKS[self.domain]:
-            raise ValueError(f"Unknown task {self.task!r} for {self.domain}; choose one of {sb3_latent.envs.TASKS[self.domain]}")
+            raise ValueError(
+                f"Unknown task {self.task!r} for {self.domain}; choose one of {sb3_latent.envs.TASKS[self.domain]}"
+            )
         if self.explorer not in EXPLORERS:
             raise ValueError(f"Unknown explorer {self.explorer!r}; choose one of {sorted(EXPLORERS)}")
         if self.start is not None and self.domain != "pointmass_maze":
@@ -87,10 +89,16 @@ class CollectConfig:
             value = getattr(self, key)
             if value is not None and value < 1:
                 raise ValueError(f"{key} must be at least 1, got {value}")
-        rnd_only = {"n_envs": self.n_envs != 1, "train_freq": self.train_freq is not None, "gradient_steps": self.gradient_steps is not None}
+        rnd_only = {
+            "n_envs": self.n_envs != 1,
+            "train_freq": self.train_freq is not None,
+            "gradient_steps": self.gradient_steps is not None,
+        }
         if self.explorer != "rnd" and any(rnd_only.values()):
             keys = [key for key, given in rnd_only.items() if given]
-            raise ValueError(f"{', '.join(keys)}: only the rnd explorer takes these (it is the one that learns), not {self.explorer}")
+            raise ValueError(
+                f"{', '.join(keys)}: only the rnd explorer takes these (it is the one that learns), not {self.explorer}"
+            )
 
     @property
     def buffer_dir(self) -> Path:
@@ -191,7 +199,9 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
     parser.add_argument("--episodes", required=True, type=int_at_least(0), help="episodes the dataset should hold when done")
     parser.add_argument("--out", required=True, type=Path, help="dataset root")
     parser.add_argument("--task", default=None, help="task whose (untrusted) reward is stored; default: the domain's first")
-    parser.add_argument("--start", default=None, choices=["uniform"], help="pointmass_maze: start positions over the whole maze")
+    parser.add_argument(
+        "--start", default=None, choices=["uniform"], help="pointmass_maze: start positions over the whole maze"
+    )
     parser.add_argument("--seed", default=0, type=int)
     parser.add_argument("--episode-length", default=1000, type=int_at_least(1), help="steps per episode (default 1000)")
     parser.add_argument("--name", default=None, help="dataset directory name; default: the explorer's name (+ _uniform)")
@@ -224,8 +234,7 @@ def main(argv: Sequence[str] | None = None) -> CollectResult:
     )
     result = collect(config, progress=not args.no_progress)
     print(
-        f"{config.buffer_dir}: {result.existing} episode(s) were there, wrote {len(result.files)} "
-        f"in {result.wall_time:.1f} s"
+        f"{config.buffer_dir}: {result.existing} episode(s) were there, wrote {len(result.files)} in {result.wall_time:.1f} s"
     )
     return result
 

@@ -19,7 +19,16 @@ from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.exorl import Transitions
 from sb3_latent.envs.pointmass import ARENA_HALF_SIZE, ROOM_NAMES, WALL_HALF_LENGTH, WALL_HALF_THICKNESS, room_of
 
-__all__ = ["GRID_BINS", "CoverageReport", "coverage_report", "draw_maze", "grid_coverage", "plot_positions", "positions", "room_shares"]
+__all__ = [
+    "GRID_BINS",
+    "CoverageReport",
+    "coverage_report",
+    "draw_maze",
+    "grid_coverage",
+    "plot_positions",
+    "positions",
+    "room_shares",
+]
 
 GRID_BINS = 20
 
@@ -157,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     xy = positions(load_transitions(args.dataset))
     report = coverage_report(xy)
-    shares = " / ".join(f"{name} {share:.3f}" for name, share in zip(ROOM_NAMES, report.room_shares))
+    shares = " / ".join(f"{name} {share:.3f}" for name, share in zip(ROOM_NAMES, report.room_shares, strict=False))
     print(f"{args.dataset}: {report.steps} steps, grid coverage {report.coverage:.3f}, rooms {shares}")
     if args.png:
         print(f"wrote {plot_positions(xy, args.png, title=args.dataset)}")

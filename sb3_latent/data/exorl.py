@@ -317,8 +317,7 @@ def load_transitions(
             widths, first = episode_widths, file
         elif episode_widths != widths:
             raise DatasetError(
-                f"{file}: (observation, action, physics) widths {episode_widths} differ from "
-                f"{widths} in {first.name}"
+                f"{file}: (observation, action, physics) widths {episode_widths} differ from {widths} in {first.name}"
             )
         parts["observation"].append(episode.observation[:-1])
         parts["action"].append(episode.action[1:])

@@ -79,7 +79,7 @@ class EpisodeRecorder(gym.Wrapper):
         row = (np.array(obs, dtype=np.float32), np.array(action, dtype=np.float32), float(reward), discount, self._state())
         self._rows.append(row)
         if terminated or truncated:
-            observation, actions, rewards, discounts, physics = zip(*self._rows)
+            observation, actions, rewards, discounts, physics = zip(*self._rows, strict=False)
             self._rows = None
             self.on_episode(
                 Episode(

@@ -10,10 +10,10 @@ with warnings.catch_warnings():
     # dm_control probes its GL backends on import; without a display GLFW warns although
     # nothing here renders (rendering users set MUJOCO_GL=egl or osmesa).
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
+    from sb3_latent.envs import humenv
     from sb3_latent.envs.custom import combine, register_task
     from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
     from sb3_latent.envs.relabel import relabel
-    from sb3_latent.envs import humenv
     from sb3_latent.envs.suite import (
         EPISODE_STEPS,
         TASKS,

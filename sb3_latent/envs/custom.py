@@ -257,9 +257,7 @@ def _task_rewards(domain: str, task: str) -> tuple[Reward, BatchedReward | None]
     return lambda physics, action: task_obj.get_reward(physics), None
 
 
-def combine(
-    domain: str, name: str, tasks: Sequence[str], weights: Sequence[float] | None = None, mode: str = "sum"
-) -> str:
+def combine(domain: str, name: str, tasks: Sequence[str], weights: Sequence[float] | None = None, mode: str = "sum") -> str:
     """
     Register a task whose reward combines existing tasks of a domain (built-in or registered):
     ``"sum"``, the weighted sum ``sum_i w_i r_i``; ``"product"``, ``prod_i r_i ** w_i`` (the

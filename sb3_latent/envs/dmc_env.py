@@ -21,9 +21,7 @@ def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
     :param observation: the task's observation dict
     :return: the flat observation
     """
-    return np.concatenate([np.asarray(value, dtype=np.float64).ravel() for value in observation.values()]).astype(
-        np.float32
-    )
+    return np.concatenate([np.asarray(value, dtype=np.float64).ravel() for value in observation.values()]).astype(np.float32)
 
 
 class DMCTaskEnv(DmControlCompatibilityV0):
@@ -88,9 +86,7 @@ class DMCTaskEnv(DmControlCompatibilityV0):
         """The physics state (``physics.get_state()``: qpos, qvel, act), float64."""
         return self._env.physics.get_state()
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """
         Start an episode from a drawn start state, or from ``options["state"]``.
 

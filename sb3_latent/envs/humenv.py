@@ -244,7 +244,7 @@ class HumEnvVectorEnv(VectorEnv):
         self.envs = []
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _scoring_env(task: str) -> HumEnvTaskEnv:
     # One model per task: building it costs far more than scoring a row.
     return HumEnvTaskEnv(task)
@@ -277,7 +277,7 @@ def relabel(task: str, physics_states: np.ndarray, actions: np.ndarray) -> np.nd
         )
     data = mujoco.MjData(model)
     rewards = np.empty(len(physics_states))
-    for i, (state, action) in enumerate(zip(physics_states, actions)):
+    for i, (state, action) in enumerate(zip(physics_states, actions, strict=False)):
         if len(state) == env.state_size:
             mujoco.mj_setState(model, data, state, _STATE_SPEC)
         else:

@@ -9,7 +9,7 @@ from sb3_latent.envs.pointmass import PointMassMaze
 from sb3_latent.envs.suite import REGISTERED_TASKS, TaskEnvironment, make_physics_env, parse_env_id
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _scoring_env(env_id: str) -> TaskEnvironment:
     # One reusable physics per task: building a model costs far more than scoring a row.
     return make_physics_env(*parse_env_id(env_id))
@@ -41,9 +41,7 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
     physics_states = np.asarray(physics_states, dtype=np.float64)
     actions = np.asarray(actions, dtype=np.float64)
     if physics_states.ndim != 2 or physics_states.shape[1] != state_size:
-        raise ValueError(
-            f"{env_id}: expected physics_states of shape [N, {state_size}], got shape {physics_states.shape}"
-        )
+        raise ValueError(f"{env_id}: expected physics_states of shape [N, {state_size}], got shape {physics_states.shape}")
     if actions.shape != (len(physics_states), action_dim):
         raise ValueError(
             f"{env_id}: expected actions of shape [{len(physics_states)}, {action_dim}] (one per state), "
@@ -61,7 +59,7 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
         return env.task.reward_fn(physics_states[:, :2], physics_states[:, 2:4], actions)
     physics, task_obj = env.physics, env.task
     rewards = np.empty(len(physics_states))
-    for i, (state, action) in enumerate(zip(physics_states, actions)):
+    for i, (state, action) in enumerate(zip(physics_states, actions, strict=False)):
         with physics.reset_context():
             physics.set_state(state)
             physics.set_control(action)

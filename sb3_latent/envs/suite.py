@@ -104,9 +104,7 @@ class WalkerFlip(walker.PlanarWalker):
         # MuJoCo fills the subtree momenta only on demand (for a sensor): compute them here.
         mj.mj_subtreeVel(physics.model.ptr, physics.data.ptr)
         angular_momentum = physics.named.data.subtree_angmom["torso"][1]
-        move = rewards.tolerance(
-            angular_momentum, bounds=(5, float("inf")), margin=5, value_at_margin=0, sigmoid="linear"
-        )
+        move = rewards.tolerance(angular_momentum, bounds=(5, float("inf")), margin=5, value_at_margin=0, sigmoid="linear")
         return stand_reward * (5 * move + 1) / 6
 
 
@@ -132,9 +130,7 @@ class CheetahSpeed(cheetah.Cheetah):
 
 def quadruped_upright(physics: quadruped.Physics) -> float:
     """1 when the torso's z-axis points up, decaying linearly to 0 upside down."""
-    return rewards.tolerance(
-        physics.torso_upright(), bounds=(1, float("inf")), margin=2, value_at_margin=0, sigmoid="linear"
-    )
+    return rewards.tolerance(physics.torso_upright(), bounds=(1, float("inf")), margin=2, value_at_margin=0, sigmoid="linear")
 
 
 class QuadrupedStand(quadruped.Move):

@@ -57,9 +57,7 @@ class DMCVectorEnv(VectorEnv):
         self.state_size = self.envs[0].state_size
         obs_size = sum(int(np.prod(spec.shape)) for spec in self.envs[0].observation_spec().values())
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float32)
-        self.single_action_space = gym.spaces.Box(
-            -1.0, 1.0, shape=self.envs[0].action_spec().shape, dtype=np.float32
-        )
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, shape=self.envs[0].action_spec().shape, dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._step_count = np.zeros(num_envs, dtype=np.int64)
@@ -99,7 +97,7 @@ class DMCVectorEnv(VectorEnv):
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"Expected {self.num_envs} seeds, got {len(seeds)}")
-            for env, env_seed in zip(self.envs, seeds):
+            for env, env_seed in zip(self.envs, seeds, strict=False):
                 if env_seed is not None:
                     env.task._random = np.random.RandomState(env_seed)
         states = None if options is None else options.get("state")

@@ -56,9 +56,7 @@ def rloo_advantages(returns: th.Tensor) -> th.Tensor:
     return returns - (returns.sum(-1, keepdim=True) - returns) / (k - 1)
 
 
-def rloo_gradient(
-    returns: th.Tensor, latents: th.Tensor, mean: th.Tensor, log_std: th.Tensor
-) -> tuple[th.Tensor, th.Tensor]:
+def rloo_gradient(returns: th.Tensor, latents: th.Tensor, mean: th.Tensor, log_std: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """The RLOO estimate of the gradient of ``E_{z ~ N(mean, exp(log_std)^2)}[R(z)]`` (paper Eq.
     ``lola_loss``): ``1/(mk) sum_{b,i} (R_bi - mean_{j != i} R_bj) grad log N(z_bi; mean, std)``.
 
@@ -244,8 +242,12 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         )
         check_argument_types(
             "LoLA",
-            ints={"n_trajectories": n_trajectories, "n_latents_per_state": n_latents_per_state,
-                  "lookahead_horizon": lookahead_horizon, "buffer_size": buffer_size},
+            ints={
+                "n_trajectories": n_trajectories,
+                "n_latents_per_state": n_latents_per_state,
+                "lookahead_horizon": lookahead_horizon,
+                "buffer_size": buffer_size,
+            },
             bools={"bootstrap": bootstrap},
         )
         if buffer_size < 1:

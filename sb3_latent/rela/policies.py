@@ -156,7 +156,12 @@ class ResidualLatentPolicy(BasePolicy):
             self.actor = LatentActor(self.observation_space, self.action_space, self.z_dim)
         else:
             self.actor = BFMActor(
-                self.observation_space, self.action_space, self.z_dim, self.actor_hidden_dim, self.actor_embedding_dim, self.actor_arch
+                self.observation_space,
+                self.action_space,
+                self.z_dim,
+                self.actor_hidden_dim,
+                self.actor_embedding_dim,
+                self.actor_arch,
             )
         self.critic = self._make_critic()
         self.critic_target = self._make_critic()

@@ -155,8 +155,13 @@ class ReLA(BFMAdaptationMixin, TD3):
     ):
         check_argument_types(
             type(self).__name__,
-            ints={"buffer_size": buffer_size, "critic_warmup_steps": critic_warmup_steps, "batch_size": batch_size,
-                  "gradient_steps": gradient_steps, "policy_delay": policy_delay},
+            ints={
+                "buffer_size": buffer_size,
+                "critic_warmup_steps": critic_warmup_steps,
+                "batch_size": batch_size,
+                "gradient_steps": gradient_steps,
+                "policy_delay": policy_delay,
+            },
             bools={"residual_critic": residual_critic, "optimize_memory_usage": optimize_memory_usage},
         )
         env, _, latent = split_env(env)
@@ -274,8 +279,14 @@ class ReLA(BFMAdaptationMixin, TD3):
             with th.set_grad_enabled(actor_step):
                 next_actions, next_base = policy.act_with_base_value(data.next_observations, next_state_parts)
             target_q = policy.td_target(
-                data.rewards, data.dones, discounts, data.next_observations, next_actions, next_base,
-                self.target_policy_noise, self.target_noise_clip,
+                data.rewards,
+                data.dones,
+                discounts,
+                data.next_observations,
+                next_actions,
+                next_base,
+                self.target_policy_noise,
+                self.target_noise_clip,
             )
             current_q = policy.q_values(data.observations, data.actions, base_values)
             critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
