@@ -340,8 +340,12 @@ def main(argv: list[str] | None = None) -> str:
         f"- ReLA with 4 updates every 4 env steps / one every step (UTD 1 both, 2 threads, same run): **{batched_gain:.2f}x**",
         "",
     ]
+    return write_report(lines, Path(args.out or "benchmarks/results/fps.md"))
+
+
+def write_report(lines: list[str], out: Path) -> str:
+    """Write the report's lines to ``out``, print them, and return the text."""
     text = "\n".join(lines)
-    out = Path(args.out or "benchmarks/results/fps.md")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
     print("\n" + text)
@@ -371,13 +375,7 @@ def write_domain_table(args: argparse.Namespace, steps: dict[str, int]) -> str:
         *(f"| `{task_id}` | {raw:,.0f} | {lola:,.0f} | **{lola / raw:.2f}x** |" for _, task_id, raw, lola in rows),
         "",
     ]
-    text = "\n".join(lines)
-    out = Path(args.out or "benchmarks/results/fps_domains.md")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print("\n" + text)
-    print(f"written to {out}")
-    return text
+    return write_report(lines, Path(args.out or "benchmarks/results/fps_domains.md"))
 
 
 if __name__ == "__main__":
