@@ -43,6 +43,7 @@ from sb3_latent.bfm import FBConfig, FBModel, InferenceBuffer, load_bfm
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.data.explorers import HoldExplorer
+from sb3_latent.envs import TASKS, env_id
 from sb3_latent.envs.suite import parse_env_id
 
 DEFAULT_ENV = "sb3_latent/pointmass_maze-reach_top_left-v0"
@@ -200,8 +201,6 @@ def domain_rows(
 
     :return: the BFM line of each domain, and ``(domain, task id, raw rate, LoLA rate)`` rows
     """
-    from sb3_latent.envs import TASKS, env_id
-
     lines, rows = [], []
     for domain in domains:
         task_id = env_id(domain, TASKS[domain][0])
@@ -355,8 +354,6 @@ def write_report(lines: list[str], out: Path) -> str:
 
 def write_domain_table(args: argparse.Namespace, steps: dict[str, int]) -> str:
     """Run :func:`domain_rows` for ``args.domains`` and write its table."""
-    from sb3_latent.envs import TASKS
-
     unknown = [domain for domain in args.domains if domain not in TASKS]
     if unknown:
         raise SystemExit(f"--domains: unknown {unknown}; expected some of {sorted(TASKS)}")

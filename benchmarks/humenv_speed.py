@@ -14,6 +14,7 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from fps import raw_batched, raw_single
 
 import sb3_latent  # noqa: F401  (registers the ids)
 from sb3_latent import LoLA
@@ -21,31 +22,6 @@ from sb3_latent.bfm import InferenceBuffer
 from sb3_latent.bfm.metamotivo import random_metamotivo, s1_archi
 from sb3_latent.cli import ArgumentParser, run_cli
 from sb3_latent.envs import env_id
-
-
-def single_rate(id: str, steps: int) -> float:
-    """Env steps/s of one env (``gym.make``, time limit included) under uniform random actions."""
-    env = gym.make(id)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 69)).astype(np.float32)
-    start = time.perf_counter()
-    for action in actions:
-        _, _, _, truncated, _ = env.step(action)
-        if truncated:
-            env.reset()
-    return steps / (time.perf_counter() - start)
-
-
-def batched_rate(id: str, num_envs: int, steps: int) -> float:
-    """Env steps/s, summed over copies, of ``gym.make_vec`` with ``num_envs`` copies."""
-    envs = gym.make_vec(id, num_envs=num_envs)
-    envs.reset(seed=0)
-    batches = max(1, steps // num_envs)
-    actions = np.random.default_rng(0).uniform(-1, 1, (batches, num_envs, 69)).astype(np.float32)
-    start = time.perf_counter()
-    for action in actions:
-        envs.step(action)
-    return batches * num_envs / (time.perf_counter() - start)
 
 
 def random_buffer(id: str, steps: int) -> InferenceBuffer:
@@ -88,10 +64,12 @@ def main(argv: list[str] | None = None) -> None:
     bfm.set_inference_buffer(random_buffer(id, 500))
     n_numbers = sum(t.numel() for t in bfm.state_dict().values())
 
-    single = single_rate(id, args.steps)
-    batched = batched_rate(id, 10, args.steps)
+    single = raw_single(id, args.steps, warmup=100, windows=1)[0]
+    batched = raw_batched(id, args.steps, warmup=100, windows=1, num_envs=10)[0]
     lola_steps, lola = lola_rate(id, bfm, args.lola_updates, args.lookahead)
-    single_after = single_rate(id, args.steps)  # the machine is shared: raw stepping again, after LoLA
+    single_after = raw_single(id, args.steps, warmup=100, windows=1)[
+        0
+    ]  # the machine is shared: raw stepping again, after LoLA
     raw = (single + single_after) / 2
     rows = [
         ("raw env, single (`gym.make`, random actions), before LoLA", args.steps, single),

@@ -76,11 +76,6 @@ def clean_dataset(tmp_path_factory) -> Path:
     return root / "point_mass_maze" / "hold_uniform" / "buffer"
 
 
-@pytest.fixture(scope="module")
-def bfm_path(tiny_fb_path) -> Path:
-    return tiny_fb_path
-
-
 def poison(buffer: Path, value: float, rows: slice) -> Path:
     """Write ``value`` into ``observation[rows]`` of the first episode of ``buffer``, in place."""
     file = sorted(buffer.glob("*.npz"))[0]
@@ -190,9 +185,9 @@ def test_trainers_skip_non_finite_updates_and_stop_after_a_run_of_them(model_cls
     assert trainer.update(batch) and trainer.num_updates == 2  # a finite batch trains again
 
 
-def test_a_non_finite_model_is_never_saved_over_a_checkpoint(bfm_path, tmp_path):
+def test_a_non_finite_model_is_never_saved_over_a_checkpoint(tiny_fb_path, tmp_path):
     path = tmp_path / "checkpoint"
-    shutil.copytree(bfm_path, path)
+    shutil.copytree(tiny_fb_path, path)
     saved = folder_bytes(tmp_path)
     model = load_bfm(path)
     with torch.no_grad():
@@ -230,8 +225,8 @@ def test_envs_refuse_non_finite_actions_and_states(domain, batched):
     env.close()
 
 
-def test_a_nan_latent_scores_no_return(bfm_path):
-    bfm = load_bfm(bfm_path)
+def test_a_nan_latent_scores_no_return(tiny_fb_path):
+    bfm = load_bfm(tiny_fb_path)
     with pytest.raises(ValueError, match="action"):
         evaluate_latents(bfm, TASK, torch.full((bfm.z_dim,), float("nan")), n_episodes=2)
 
@@ -275,8 +270,8 @@ def test_property_any_non_finite_entry_raises_and_any_finite_one_steps(domain, b
     env.close()
 
 
-def test_relabel_refuses_non_finite_states(bfm_path):
-    buffer = load_bfm(bfm_path).inference_buffer
+def test_relabel_refuses_non_finite_states(tiny_fb_path):
+    buffer = load_bfm(tiny_fb_path).inference_buffer
     states = buffer.next_physics.copy()
     states[7, 1] = np.nan
     with pytest.raises(ValueError, match="physics_states.*row 7"):
@@ -288,12 +283,14 @@ def plus_100(reward: float) -> float:
     return reward + 100.0
 
 
-def test_lola_refuses_wrappers_its_rollouts_bypass(bfm_path):
-    latent = BFMLatentEnv(TASK, bfm_path)
+def test_lola_refuses_wrappers_its_rollouts_bypass(tiny_fb_path):
+    latent = BFMLatentEnv(TASK, tiny_fb_path)
     for env, wrapper in [
         (TransformReward(latent, plus_100), "TransformReward"),
         (
-            BFMLatentEnv(TransformObservation(gym.make(TASK), lambda o: 2 * o, gym.make(TASK).observation_space), bfm_path),
+            BFMLatentEnv(
+                TransformObservation(gym.make(TASK), lambda o: 2 * o, gym.make(TASK).observation_space), tiny_fb_path
+            ),
             "TransformObservation",
         ),
         (VecNormalize(DummyVecEnv([lambda: latent])), "VecNormalize"),
@@ -301,14 +298,16 @@ def test_lola_refuses_wrappers_its_rollouts_bypass(bfm_path):
         with pytest.raises(ValueError, match=wrapper):
             LoLA("BFMPolicy", env, seed=0, **LOLA_TINY)
     # What changes nothing is fine: Monitor, and gym.make's TimeLimit / OrderEnforcing / env checker.
-    LoLA("BFMPolicy", Monitor(gym.make(LATENT, bfm=str(bfm_path))), seed=0, **LOLA_TINY)
+    LoLA("BFMPolicy", Monitor(gym.make(LATENT, bfm=str(tiny_fb_path))), seed=0, **LOLA_TINY)
 
 
 @pytest.mark.parametrize("algo", [ReLA, TD3Init], ids=["rela", "td3_init"])
-def test_rela_and_baselines_refuse_wrappers_around_a_latent_env_and_honour_the_task_env_s(algo, bfm_path):
+def test_rela_and_baselines_refuse_wrappers_around_a_latent_env_and_honour_the_task_env_s(algo, tiny_fb_path):
     with pytest.raises(ValueError, match="TransformReward"):
-        algo("BFMPolicy", TransformReward(BFMLatentEnv(TASK, bfm_path), plus_100), buffer_size=100, batch_size=8)
-    model = algo("BFMPolicy", BFMLatentEnv(TransformReward(gym.make(TASK), plus_100), bfm_path), buffer_size=100, batch_size=8)
+        algo("BFMPolicy", TransformReward(BFMLatentEnv(TASK, tiny_fb_path), plus_100), buffer_size=100, batch_size=8)
+    model = algo(
+        "BFMPolicy", BFMLatentEnv(TransformReward(gym.make(TASK), plus_100), tiny_fb_path), buffer_size=100, batch_size=8
+    )
     model.env.reset()
     _, reward, _, _ = model.env.step(np.zeros((1, 2), np.float32))
     assert reward[0] >= 100.0
@@ -326,20 +325,20 @@ def test_rela_and_baselines_refuse_wrappers_around_a_latent_env_and_honour_the_t
         ({"learning_rate": lambda _: float("nan")}, "learning_rate"),
     ],
 )
-def test_lola_refuses_hyperparameters_that_break_it(kwargs, name, bfm_path):
+def test_lola_refuses_hyperparameters_that_break_it(kwargs, name, tiny_fb_path):
     with pytest.raises(ValueError, match=name):
-        LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm_path), seed=0, **LOLA_TINY, **kwargs)
+        LoLA("BFMPolicy", BFMLatentEnv(TASK, tiny_fb_path), seed=0, **LOLA_TINY, **kwargs)
 
 
-def test_lola_refuses_a_bfm_whose_discount_is_not_a_discount(bfm_path):
-    bfm = load_bfm(bfm_path)
+def test_lola_refuses_a_bfm_whose_discount_is_not_a_discount(tiny_fb_path):
+    bfm = load_bfm(tiny_fb_path)
     bfm.config.discount = float("nan")  # a model built in memory and edited: its config is not checked again
     with pytest.raises(ValueError, match="discount"):
         LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm), seed=0, **LOLA_TINY)
 
 
-def test_lola_rolls_back_a_step_that_makes_mu_non_finite_and_warns_after_a_run(bfm_path, tmp_path):
-    model = LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm_path), seed=0, **LOLA_TINY)
+def test_lola_rolls_back_a_step_that_makes_mu_non_finite_and_warns_after_a_run(tiny_fb_path, tmp_path):
+    model = LoLA("BFMPolicy", BFMLatentEnv(TASK, tiny_fb_path), seed=0, **LOLA_TINY)
     model.learn(model.n_trajectories * model.lookahead_horizon)
     model.save(tmp_path / "lola.zip")
     saved = (tmp_path / "lola.zip").read_bytes()
@@ -375,8 +374,8 @@ class NaNRewardAt(gym.Wrapper):
         return obs, float("nan") if self.count == self.at else reward, terminated, truncated, info
 
 
-def test_rela_drops_non_finite_transitions_and_never_steps_z_on_a_skipped_critic_step(bfm_path):
-    model = ReLA("BFMPolicy", NaNRewardAt(gym.make(TASK), 5), bfm=str(bfm_path), buffer_size=100, batch_size=8, seed=0)
+def test_rela_drops_non_finite_transitions_and_never_steps_z_on_a_skipped_critic_step(tiny_fb_path):
+    model = ReLA("BFMPolicy", NaNRewardAt(gym.make(TASK), 5), bfm=str(tiny_fb_path), buffer_size=100, batch_size=8, seed=0)
     with pytest.warns(UserWarning, match="not stored in the replay buffer"):
         model.learn(20)
     buffer = model.replay_buffer
@@ -495,9 +494,9 @@ def test_the_real_entry_point_exits_2_without_a_traceback(tmp_path):
 
 
 # -- 7. checkpoints and zips ----------------------------------------------------------------
-def test_a_checkpoint_without_sha256_loads_with_a_warning(bfm_path, tmp_path):
+def test_a_checkpoint_without_sha256_loads_with_a_warning(tiny_fb_path, tmp_path):
     path = tmp_path / "checkpoint"
-    shutil.copytree(bfm_path, path)
+    shutil.copytree(tiny_fb_path, path)
     config = json.loads((path / "config.json").read_text())
     del config["sha256"]
     (path / "config.json").write_text(json.dumps(config))
@@ -505,12 +504,12 @@ def test_a_checkpoint_without_sha256_loads_with_a_warning(bfm_path, tmp_path):
     with pytest.warns(UserWarning, match="model.safetensors.*SHA-256"):
         load_bfm(path)
     assert folder_bytes(path) == saved
-    assert "sha256" in json.loads((bfm_path / "config.json").read_text())  # every save records it
+    assert "sha256" in json.loads((tiny_fb_path / "config.json").read_text())  # every save records it
 
 
-def test_a_killed_save_leaves_no_orphan_after_the_next_save_or_resume(bfm_path, tmp_path):
+def test_a_killed_save_leaves_no_orphan_after_the_next_save_or_resume(tiny_fb_path, tmp_path):
     path = tmp_path / "checkpoint"
-    shutil.copytree(bfm_path, path)
+    shutil.copytree(tiny_fb_path, path)
     for cleaner in (lambda: load_bfm(path).save(path), lambda: recover_interrupted_save(path)):
         orphan = tmp_path / ".checkpoint.k1ll3d00"  # what mkdtemp had made when the save was killed
         orphan.mkdir()
@@ -523,9 +522,9 @@ def test_a_killed_save_leaves_no_orphan_after_the_next_save_or_resume(bfm_path, 
     assert mine.exists() and load_bfm(path) is not None
 
 
-def test_non_finite_weights_are_refused_at_load_naming_the_tensor(bfm_path, tmp_path):
+def test_non_finite_weights_are_refused_at_load_naming_the_tensor(tiny_fb_path, tmp_path):
     path = tmp_path / "checkpoint"
-    shutil.copytree(bfm_path, path)
+    shutil.copytree(tiny_fb_path, path)
     weights = load_file(path / "model.safetensors")
     name = sorted(weights)[0]
     weights[name] = weights[name].clone().fill_(float("inf"))
@@ -542,8 +541,8 @@ def test_non_finite_weights_are_refused_at_load_naming_the_tensor(bfm_path, tmp_
 
 
 @pytest.mark.parametrize("damage", ["truncate", "no_data"])
-def test_a_damaged_algorithm_zip_names_its_path(damage, bfm_path, tmp_path):
-    model = LoLA("BFMPolicy", BFMLatentEnv(TASK, bfm_path), seed=0, **LOLA_TINY)
+def test_a_damaged_algorithm_zip_names_its_path(damage, tiny_fb_path, tmp_path):
+    model = LoLA("BFMPolicy", BFMLatentEnv(TASK, tiny_fb_path), seed=0, **LOLA_TINY)
     path = tmp_path / "lola.zip"
     model.save(path)
     data = path.read_bytes()
@@ -554,5 +553,5 @@ def test_a_damaged_algorithm_zip_names_its_path(damage, bfm_path, tmp_path):
             archive.writestr("policy.pth", b"")
     saved = path.read_bytes()
     with pytest.raises(ValueError, match="lola.zip"):
-        LoLA.load(path, env=BFMLatentEnv(TASK, bfm_path))
+        LoLA.load(path, env=BFMLatentEnv(TASK, tiny_fb_path))
     assert path.read_bytes() == saved
