@@ -14,6 +14,7 @@ from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_finger
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
+from sb3_latent.rela.rela import z_step_accepted
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -244,6 +245,112 @@ def test_trust_region_keeps_z_near_z_r(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=1.5)
     with pytest.raises(ValueError, match="adapt='z'"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=0.9, adapt="actor")
+
+
+def test_z_step_accepted_keeps_gains_and_drops_within_the_tolerance():
+    assert z_step_accepted(1.0, 1.5, tol=0.0)  # an improvement
+    assert z_step_accepted(1.0, 1.0, tol=0.0)
+    assert not z_step_accepted(1.0, 0.999, tol=0.0)  # strict: no drop at all
+    assert z_step_accepted(-2.0, -2.05, tol=0.1)  # a drop within the tolerance
+    assert not z_step_accepted(-2.0, -2.2, tol=0.1)  # beyond it
+    assert not z_step_accepted(1.0, math.nan, tol=10.0)
+    assert not z_step_accepted(1.0, math.inf, tol=10.0)
+
+
+def z_step_values(model: ReLA, with_residual: bool) -> list[tuple[bool, float, float]]:
+    """Wrap ``model.train`` to record, for every update, whether z moved and the critic's
+    estimate V of z before and after it at the batch's next states, computed here from the BFM
+    and the critic: E_s[psi(s, pi_z(s), z_r)^T w_r (+ Q_res_1(s, pi_z(s)))]."""
+    policy, bfm, records, batches = model.policy, model.bfm, [], []
+    sample, train = model.replay_buffer.sample, model.train
+
+    def recorded_sample(*args, **kwargs):
+        batches.append(sample(*args, **kwargs))
+        return batches[-1]
+
+    def value(z: torch.Tensor, obs: torch.Tensor) -> float:
+        with torch.no_grad():
+            actions = bfm.act(obs, z)
+            v = bfm.q_value(obs, actions, policy.z_r, policy.w_r)
+            if with_residual:
+                v = v + model.critic.q1_forward(obs, actions).squeeze(-1)
+        return v.mean().item()
+
+    def recorded_train(gradient_steps: int, batch_size: int = 100) -> None:
+        z_before = policy.actor.z.detach().clone()
+        train(gradient_steps, batch_size)
+        z_after, obs = policy.actor.z.detach(), batches[-1].next_observations
+        records.append((not torch.equal(z_before, z_after), value(z_before, obs), value(z_after, obs)))
+
+    model.replay_buffer.sample, model.train = recorded_sample, recorded_train
+    return records
+
+
+@pytest.mark.parametrize("mode", ["full", "base"])
+def test_z_acceptance_never_lets_the_estimate_drop(bfm, mode):
+    """With a harmful step size (Adam at lr 0.5 throws z around the sphere), plain ReLA moves z
+    to latents whose estimate is lower than the one before; with the acceptance test z never
+    does, and the rejected steps are counted in the logger."""
+    harmful = dict(learning_rate=0.5, action_noise=noise(), **FAST)
+    plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **harmful)
+    plain_steps = z_step_values(plain, with_residual=mode == "full")
+    plain.learn(200)
+    assert any(before - after > 1e-3 * abs(before) for _, before, after in plain_steps)
+
+    tested = ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_acceptance=mode, **harmful)
+    steps = z_step_values(tested, with_residual=mode == "full")
+    tested.learn(200)
+    moved = [(before, after) for changed, before, after in steps if changed]
+    assert moved, "every step rejected: the test checks nothing"
+    for before, after in moved:
+        assert after >= before - 1e-5 * (1 + abs(before))  # rounding of two ways to compute the same value
+    assert tested.z_rejections == len(steps) - len(moved) > 0
+    assert tested.logger.name_to_value["train/z_rejected"] == tested.z_rejections
+    assert np.linalg.norm(tested.z) == pytest.approx(np.sqrt(bfm.z_dim), rel=1e-5)
+
+
+def test_z_acceptance_that_accepts_every_step_changes_nothing(bfm):
+    """The test itself draws no randomness and changes nothing: with a tolerance no step
+    reaches, the run is the plain run (same seed, same z)."""
+    common = dict(learning_rate=0.05, action_noise=noise(), **FAST)
+    plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
+    plain.learn(100)
+    tested = ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_acceptance="base", z_acceptance_tol=1e9, **common)
+    tested.learn(100)
+    assert tested.z_rejections == 0
+    np.testing.assert_array_equal(tested.z, plain.z)
+    assert not np.allclose(plain.z, plain.z_r)
+    assert "train/z_rejected" not in plain.logger.name_to_value
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, word",
+    [
+        ({"z_acceptance": "strict"}, ValueError, "z_acceptance"),
+        ({"z_acceptance": "full", "adapt": "actor"}, ValueError, "adapt='z'"),
+        ({"z_acceptance": "base", "residual_critic": False}, ValueError, "residual_critic"),
+        ({"z_acceptance": "full", "z_acceptance_tol": -0.1}, ValueError, "z_acceptance_tol"),
+        ({"z_acceptance": "full", "z_acceptance_tol": math.nan}, ValueError, "z_acceptance_tol"),
+        ({"z_acceptance": "full", "z_acceptance_tol": "0.1"}, TypeError, "z_acceptance_tol"),
+        ({"z_acceptance_tol": 0.1}, ValueError, "z_acceptance"),
+    ],
+    ids=["mode", "adapt", "no-R", "negative", "nan", "string", "tol-alone"],
+)
+def test_z_acceptance_bad_arguments(bfm, kwargs, error, word):
+    with pytest.raises(error, match=word):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, **kwargs)
+
+
+def test_early_drop_remedies_are_saved_and_loaded(bfm, tmp_path):
+    remedies = dict(critic_warmup_steps=5, trust_region_min_cos=0.9, z_acceptance="base", z_acceptance_tol=0.25)
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.5, action_noise=noise(), **remedies, **FAST)
+    model.learn(40)
+    model.save(tmp_path / "rela.zip")
+    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gym.make(ENV_ID))
+    assert {key: getattr(loaded, key) for key in remedies} == remedies
+    assert loaded.z_rejections == model.z_rejections
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.logger.name_to_value["train/z_rejected"] == loaded.z_rejections
 
 
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):

@@ -21,6 +21,7 @@ built in memory or moved elsewhere. A BFM whose weights do not match the fingerp
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -39,6 +40,25 @@ from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
 from sb3_latent.rela.buffers import BaseValueReplayBuffer
 from sb3_latent.rela.policies import ResidualLatentPolicy
 from sb3_latent.rela.state_parts import has_state_parts
+
+#: What judges a z step with ``z_acceptance``: the full critic or its frozen base term (see :class:`ReLA`).
+Z_ACCEPTANCE_MODES = ("full", "base")
+
+
+def z_step_accepted(value_before: float, value_after: float, tol: float) -> bool:
+    """The acceptance test of a z step (ReLA's ``z_acceptance``): the step z -> z' is kept iff
+
+        V(z') >= V(z) - tol,
+
+    where V is a critic's estimate of pi_z at the actor batch's states (see
+    :meth:`~sb3_latent.rela.policies.ResidualLatentPolicy.latent_value`). A non-finite V(z') is rejected.
+
+    :param value_before: V(z), the estimate before the step (finite).
+    :param value_after: V(z'), the estimate after it, at the same states and under the same critic.
+    :param tol: the largest drop of the estimate accepted (>= 0; 0: no drop at all).
+    :return: whether z' is kept.
+    """
+    return math.isfinite(value_after) and value_after >= value_before - tol
 
 
 class ReLA(BFMAdaptationMixin, TD3):
@@ -61,7 +81,7 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``
-    and ``trust_region_min_cos`` (two remedies for the early drop: see the parameters), ``adapt="actor"``
+    ``trust_region_min_cos`` and ``z_acceptance`` (three remedies for the early drop: see the parameters), ``adapt="actor"``
     (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
@@ -87,6 +107,19 @@ class ReLA(BFMAdaptationMixin, TD3):
         z, the second remedy tried for the early drop). Why: the frozen base critic
         psi(s, a, z_r)^T w_r is the value of pi_{z_r}, so its action-gradient is a trustworthy
         improvement direction only for policies close to pi_{z_r}. Only with ``adapt="z"``.
+    :param z_acceptance: if set, an acceptance test of every z step (a third remedy for the
+        early drop): after the step z -> z' (and the trust region's projection), the estimate
+        V of both latents at the actor batch's states s is compared, and z' is kept only if
+        V(z') >= V(z) - ``z_acceptance_tol`` (:func:`z_step_accepted`); otherwise z is restored
+        (Adam's moments keep the rejected step's gradient) and the rejection counted
+        (``train/z_rejected``, :attr:`z_rejections`). ``"full"``: V(z) = E_s[psi(s, pi_z(s), z_r)^T w_r
+        + Q_res_1(s, pi_z(s))], the objective the step ascends, so only steps that overshoot it
+        are rejected; ``"base"``: V(z) = E_s[psi(s, pi_z(s), z_r)^T w_r], the frozen base critic
+        alone, so the residual critic, fitted on little data early on, can move z only where the
+        pretrained critic does not value pi_z lower. Only with ``adapt="z"``; ``"base"`` needs
+        ``residual_critic=True``.
+    :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
+        critic's units, a discounted return; 0: none).
     :param batch_size: minibatch size.
     :param tau: Polyak rate of the critic targets.
     :param gamma: discount; default the BFM's, the only one consistent with psi^T w_r.
@@ -130,6 +163,8 @@ class ReLA(BFMAdaptationMixin, TD3):
         warm_start_steps: int = 0,
         critic_warmup_steps: int = 0,
         trust_region_min_cos: float | None = None,
+        z_acceptance: str | None = None,
+        z_acceptance_tol: float = 0.0,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -177,6 +212,10 @@ class ReLA(BFMAdaptationMixin, TD3):
             if not -1.0 <= trust_region_min_cos <= 1.0:
                 raise ValueError(f"trust_region_min_cos={trust_region_min_cos}: expected a cosine in [-1, 1]")
         self.trust_region_min_cos = trust_region_min_cos
+        self._check_z_acceptance(z_acceptance, z_acceptance_tol, adapt, residual_critic)
+        self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
+        #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
+        self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
         super().__init__(
             policy,
@@ -204,6 +243,24 @@ class ReLA(BFMAdaptationMixin, TD3):
             device=device,
             _init_setup_model=_init_setup_model,
         )
+
+    @staticmethod
+    def _check_z_acceptance(z_acceptance: str | None, tol: Any, adapt: str, residual_critic: bool) -> None:
+        """Raise a ``ValueError`` (``TypeError`` for a tolerance that is not a number) naming the bad argument."""
+        if isinstance(tol, (bool, np.bool_)) or not isinstance(tol, (int, float, np.integer, np.floating)):
+            raise TypeError(f"ReLA: z_acceptance_tol must be a number, got {tol!r}")
+        if not math.isfinite(tol) or tol < 0:
+            raise ValueError(f"z_acceptance_tol={tol}: expected a finite tolerance >= 0")
+        if z_acceptance is None:
+            if tol != 0:
+                raise ValueError(f"z_acceptance_tol={tol} is used by the z acceptance test: set z_acceptance too")
+            return
+        if z_acceptance not in Z_ACCEPTANCE_MODES:
+            raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
+        if adapt != "z":
+            raise ValueError(f"z_acceptance tests steps of the latent z: it needs adapt='z', got adapt={adapt!r}")
+        if z_acceptance == "base" and not residual_critic:
+            raise ValueError("z_acceptance='base' judges z by the frozen base critic: it needs residual_critic=True")
 
     def _init_policy(self, bfm: BaseBFM, z_r: th.Tensor, w_r: th.Tensor, z_init: th.Tensor) -> None:
         self.policy.set_bfm(bfm)
@@ -297,11 +354,15 @@ class ReLA(BFMAdaptationMixin, TD3):
 
             if actor_step and critic_stepped:  # never move z on a critic that could not learn from this batch
                 actor_loss = -policy.actor_objective(data.next_observations, next_actions, next_base)
+                z_before = self.actor.z.detach().clone() if self.z_acceptance is not None else None
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     self.actor.after_step()
                     if self.trust_region_min_cos is not None:
                         with th.no_grad():
                             self.actor.z.copy_(project_to_cap(self.actor.z, policy.z_r, self.trust_region_min_cos))
+                    if z_before is not None:
+                        value_before = -actor_loss if self.z_acceptance == "full" else next_base.mean()  # type: ignore[union-attr]
+                        self._accept_or_restore_z(z_before, value_before.item(), data.next_observations, next_state_parts)
                     actor_losses.append(actor_loss.item())
             if delayed_step:
                 policy.critic_soft_update(self.tau)
@@ -313,7 +374,25 @@ class ReLA(BFMAdaptationMixin, TD3):
             self.logger.record("train/critic_loss", np.mean(critic_losses))
         self.logger.record("train/nonfinite_skipped_critic", self._nonfinite_skips["critic"])
         self.logger.record("train/nonfinite_skipped_actor", self._nonfinite_skips["actor"])
+        if self.z_acceptance is not None:
+            self.logger.record("train/z_rejected", self.z_rejections)
         self._record_adaptation()
+
+    def _accept_or_restore_z(
+        self, z_before: th.Tensor, value_before: float, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None
+    ) -> None:
+        """The acceptance test of the z step just taken (``z_acceptance``): keep the new z if
+        :func:`z_step_accepted` by the estimate at the actor batch's states ``obs``, else put
+        ``z_before`` back and count the rejection.
+
+        :param z_before: z before the step.
+        :param value_before: V(z_before) at ``obs`` under the current critic.
+        """
+        value_after = self.policy.latent_value(obs, state_parts, with_residual=self.z_acceptance == "full")
+        if not z_step_accepted(value_before, value_after, self.z_acceptance_tol):
+            with th.no_grad():
+                self.actor.z.copy_(z_before)
+            self.z_rejections += 1
 
     @property
     def w_r(self) -> np.ndarray:
