@@ -119,7 +119,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         pretrained critic does not value pi_z lower. Only with ``adapt="z"``; ``"base"`` needs
         ``residual_critic=True``.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
-        critic's units, a discounted return; 0: none).
+        critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
+        (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
+        change one small z step makes: below that rounding, the test rejects steps at random.
     :param batch_size: minibatch size.
     :param tau: Polyak rate of the critic targets.
     :param gamma: discount; default the BFM's, the only one consistent with psi^T w_r.
