@@ -11,7 +11,8 @@ every ``eval_every`` episodes evaluate the deterministic policy over ``eval_epis
 episodes. Each evaluation is one row of ``<out>/runs.csv`` (return, improvement over zero-shot
 in %, cosine of z to z_r where the algorithm has a latent). Finished runs are skipped when
 the grid restarts. The aggregate (rliable IQM with 95% bootstrap intervals over tasks x
-seeds), a markdown table and the plots land next to the CSV.
+seeds), a markdown table and the plots land next to the CSV (``benchmarks/adaptation_report.py``,
+which also summarises several grids by domain).
 
 Algorithms are built from ``zoo_hyperparams/<algo>.yml`` (the env's entry, else
 ``default``), the same files as ``python -m sb3_latent.train``. ``--gym-packages`` names modules that
@@ -26,14 +27,13 @@ import csv
 import dataclasses
 import importlib
 import math
-import platform
-import re
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from adaptation_report import FIELDS, write_report
 
 from sb3_latent.cli import ArgumentParser, run_cli
 
@@ -42,20 +42,6 @@ PRESETS = {
     "cpu": {"episodes": 20, "eval_every": 2, "eval_episodes": 10, "seeds": 3},
     "paper": {"episodes": 300, "eval_every": 10, "eval_episodes": 50, "seeds": 5},
 }
-FIELDS = [
-    "bfm",
-    "task",
-    "algo",
-    "seed",
-    "episodes",
-    "env_steps",
-    "return_mean",
-    "return_std",
-    "zero_shot",
-    "improvement_pct",
-    "cos_sim_zr",
-    "wall_s",
-]
 EPISODE_STEPS = 1000
 
 
@@ -303,259 +289,6 @@ def run_grid(
             for ref in ready:
                 save_result(csv_path, pending.pop(ref), ray.get(ref))
                 bar.update(1)
-
-
-def read_rows(csv_path: Path) -> list[dict[str, Any]]:
-    with csv_path.open() as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
-        for key in ("seed", "episodes", "env_steps"):
-            row[key] = int(row[key])
-        for key in ("return_mean", "return_std", "zero_shot", "improvement_pct", "cos_sim_zr", "wall_s"):
-            row[key] = float(row[key])
-    return rows
-
-
-def aggregate(
-    rows: list[dict[str, Any]], key: str = "improvement_pct", reps: int = 2000
-) -> dict[str, dict[int, tuple[float, float, float]]]:
-    """rliable IQM and 95% bootstrap interval of ``key`` over tasks x seeds (the runs pooled, not stratified by task), per
-    algorithm and evaluation point: ``{algo: {episodes: (iqm, low, high)}}``. Runs whose
-    value is NaN (zero-shot near 0, or no latent) are left out."""
-    from rliable import library as rly
-    from rliable import metrics
-
-    out: dict[str, dict[int, tuple[float, float, float]]] = {}
-    for algo in sorted({r["algo"] for r in rows}):
-        out[algo] = {}
-        for episodes in sorted({r["episodes"] for r in rows if r["algo"] == algo}):
-            values = np.array([r[key] for r in rows if r["algo"] == algo and r["episodes"] == episodes])
-            values = values[np.isfinite(values)]
-            if len(values) == 0:
-                continue
-            # The same CSV always gives the same intervals. rliable 1.2 hands its random_state to
-            # arch 7, which ignores it and draws from NumPy's global generator: seed that one.
-            np.random.seed(0)
-            point, interval = rly.get_interval_estimates(
-                {algo: values.reshape(-1, 1)}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps
-            )
-            out[algo][episodes] = (float(point[algo][0]), float(interval[algo][0, 0]), float(interval[algo][1, 0]))
-    return out
-
-
-def plot_curves(stats: dict[str, dict[int, tuple[float, float, float]]], ylabel: str, png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for algo, points in stats.items():
-        if not points:
-            continue
-        x = np.array(sorted(points))
-        iqm, low, high = (np.array([points[e][i] for e in x]) for i in range(3))
-        ax.plot(x, iqm, label=algo, marker=".")
-        ax.fill_between(x, low, high, alpha=0.2)
-    ax.axhline(0.0 if "improvement" in ylabel else 1.0, color="gray", lw=0.8, ls="--")
-    ax.set_xlabel("episodes of adaptation")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-
-
-def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | None:
-    """Paper Figure 3 in 2-D: per pointmass task, one episode of the zero-shot policy and of
-    ``algo``'s adapted latent (run ``seed``), from the same start, drawn over the maze."""
-    store = csv_path.with_name("latents.npz")
-    if not store.exists():
-        return None
-    import gymnasium as gym
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import torch
-
-    from sb3_latent.bfm import infer_task_z, load_bfm
-    from sb3_latent.bfm.pretrained import bfm_folder
-    from sb3_latent.data.coverage import draw_maze
-    from sb3_latent.envs import parse_env_id
-
-    latents = np.load(store)
-    rows = read_rows(csv_path)
-    cells = sorted(
-        {(r["bfm"], r["task"]) for r in rows if r["algo"] == algo and parse_env_id(r["task"])[0] == "pointmass_maze"}
-    )
-    cells = [(bfm, task) for bfm, task in cells if f"{algo}|{task}|{seed}" in latents]
-    if not cells:
-        return None
-    fig, axes = plt.subplots(1, len(cells), figsize=(2.6 * len(cells), 2.9), squeeze=False)
-    for ax, (bfm_path, task) in zip(axes[0], cells, strict=False):
-        bfm = load_bfm(bfm_folder(bfm_path))
-        z = torch.stack([infer_task_z(bfm, task), torch.as_tensor(latents[f"{algo}|{task}|{seed}"])])
-        envs = gym.make_vec(task, num_envs=2)
-        obs, _ = envs.reset(seed=[7, 7])
-        path = [obs[:, :2]]
-        with torch.no_grad():
-            for _ in range(EPISODE_STEPS):
-                obs, *_ = envs.step(bfm.act(obs, z).numpy())
-                path.append(obs[:, :2])
-        envs.close()
-        path = np.stack(path)
-        draw_maze(ax)
-        ax.plot(path[:, 0, 0], path[:, 0, 1], color="tab:gray", lw=1.2, label="zero-shot")
-        ax.plot(path[:, 1, 0], path[:, 1, 1], color="tab:red", lw=1.2, label=f"{algo} (seed {seed})")
-        ax.scatter(*path[0, 0], color="black", s=12, zorder=4)
-        ax.set_title(parse_env_id(task)[1], fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    axes[0][0].legend(fontsize=6, loc="lower left")
-    fig.tight_layout()
-    # Sweep labels such as "lola[learning_rate=0.1]" hold characters that break file names and markdown links.
-    png = csv_path.with_name(f"trajectories_{re.sub(r'[^A-Za-z0-9_.-]+', '_', algo).strip('_')}.png")
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-    return png
-
-
-def split_variants(rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
-    """(algorithms run on the whole grid, variants run on only part of it). IQMs over different
-    runs are not comparable, so the variants (e.g. a remedy tried on 3 of 7 tasks) get their own
-    plot and table, next to their base algorithm on the same runs."""
-    grids = {algo: {(r["task"], r["seed"]) for r in rows if r["algo"] == algo} for algo in sorted({r["algo"] for r in rows})}
-    largest = max(len(cells) for cells in grids.values())
-    full = [algo for algo, cells in grids.items() if len(cells) == largest]
-    return full, [algo for algo in grids if algo not in full]
-
-
-def improvement_lines(rows: list[dict[str, Any]], improvement: dict[str, dict[int, tuple[float, float, float]]]) -> list[str]:
-    lines = ["| algo | episodes | IQM improvement % [95% CI] | mean return | runs in % |", "|---|---|---|---|---|"]
-    for algo, points in improvement.items():
-        for episodes in sorted({r["episodes"] for r in rows if r["algo"] == algo}):
-            cell = [r for r in rows if r["algo"] == algo and r["episodes"] == episodes]
-            finite = sum(np.isfinite(r["improvement_pct"]) for r in cell)
-            iqm = points.get(episodes)
-            text = f"{iqm[0]:+.1f} [{iqm[1]:+.1f}, {iqm[2]:+.1f}]" if iqm else "n/a"
-            lines.append(
-                f"| {algo} | {episodes} | {text} | {np.mean([r['return_mean'] for r in cell]):.1f} | {finite}/{len(cell)} |"
-            )
-    return lines
-
-
-#: A line of the report after which its text is written by hand: :func:`write_report` keeps it.
-HAND_WRITTEN_MARKER = (
-    "<!-- Written by hand: benchmarks/adaptation.py keeps everything from this line on when it rewrites the report. -->"
-)
-
-
-def write_report(csv_path: Path, command: str) -> Path:
-    """The markdown table (IQM improvement and return per algorithm and evaluation point) and
-    the two plots (paper Figure 4 top and bottom); variants run on part of the grid get a third
-    plot and a table beside their base algorithm on the same runs. Text written by hand after
-    :data:`HAND_WRITTEN_MARKER` (which ends every report) in an existing report is kept; an
-    existing report without the marker is renamed ``adaptation.earlier.md``, never overwritten."""
-    from sb3_latent.bfm.train import unused_name
-    from sb3_latent.envs import parse_env_id
-
-    all_rows = read_rows(csv_path)
-    full, variants = split_variants(all_rows)
-    rows = [r for r in all_rows if r["algo"] in full]
-    improvement = aggregate(rows, "improvement_pct")
-    cosine = aggregate(rows, "cos_sim_zr")
-    out_dir = csv_path.parent
-    plot_curves(improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement.png")
-    plot_curves(cosine, "cos(z, z_r), IQM", out_dir / "cos_sim_zr.png")
-    tasks = sorted({r["task"] for r in rows})
-    seeds = sorted({r["seed"] for r in rows})
-    lines = [
-        "# Adaptation results",
-        "",
-        f"Command (the last one to write this report; `{csv_path.name}` holds the runs of every command given this folder): "
-        f"`{command}`  ",
-        f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}; one torch thread per run. "
-        f"{len(tasks)} tasks x {len(seeds)} seeds; CSV: `{csv_path.name}`.",
-        "",
-        "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across "
-        "tasks, not stratified) "
-        "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
-        "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks "
-        "(one LoLA update "
-        "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a "
-        "multiple of "
-        "the block), so such a point can have had up to one block more interaction (the CSV's `env_steps` is exact). Each "
-        "run used the torch matmul precision "
-        "of the command that ran it, which the CSV does not record.",
-        "",
-        "![improvement](improvement.png) ![cosine](cos_sim_zr.png)",
-        "",
-        *improvement_lines(rows, improvement),
-    ]
-    if variants:
-        cells = {(r["task"], r["seed"]) for r in all_rows if r["algo"] in variants}
-        bases = {algo.split("[")[0] for algo in variants}
-        variant_rows = [
-            r for r in all_rows if (r["task"], r["seed"]) in cells and (r["algo"] in variants or r["algo"] in bases)
-        ]
-        variant_improvement = aggregate(variant_rows, "improvement_pct")
-        plot_curves(variant_improvement, "improvement over zero-shot (%), IQM", out_dir / "improvement_variants.png")
-        variant_tasks = sorted({parse_env_id(task)[1] for task, _ in cells})
-        lines += [
-            "",
-            f"Variants run on part of the grid ({', '.join(variant_tasks)}), beside their base algorithm on the same runs:",
-            "",
-            "![variants](improvement_variants.png)",
-            "",
-            *improvement_lines(variant_rows, variant_improvement),
-        ]
-    rows = all_rows
-    lines += [
-        "",
-        "Per task: zero-shot and final return, mean over seeds (min-max in brackets).",
-        "",
-        "| algo | task | seeds | episodes | zero-shot | final return |",
-        "|---|---|---|---|---|---|",
-    ]
-    for algo in sorted({r["algo"] for r in rows}):
-        for task in tasks:
-            cell = [r for r in rows if r["algo"] == algo and r["task"] == task]
-            if not cell:
-                continue
-            last = max(r["episodes"] for r in cell)
-            final = np.array([r["return_mean"] for r in cell if r["episodes"] == last])
-            zero = np.array([r["return_mean"] for r in cell if r["episodes"] == 0])
-            lines.append(
-                f"| {algo} | {parse_env_id(task)[1]} | {len(final)} | {last} "
-                f"| {zero.mean():.1f} [{zero.min():.1f}-{zero.max():.1f}] "
-                f"| {final.mean():.1f} [{final.min():.1f}-{final.max():.1f}] |"
-            )
-    for algo in sorted({r["algo"] for r in rows}):
-        png = plot_maze_trajectories(csv_path, algo)
-        if png is not None:
-            lines += [
-                "",
-                f"Trajectories of the zero-shot policy (gray) and {algo}'s adapted latent (red), seed 0:",
-                "",
-                f"![trajectories]({png.name})",
-            ]
-    report = out_dir / "adaptation.md"
-    text = "\n".join(lines) + "\n\n"
-    hand_written = HAND_WRITTEN_MARKER + "\n"
-    if report.exists():
-        earlier = report.read_text()
-        if HAND_WRITTEN_MARKER in earlier:
-            hand_written = earlier[earlier.index(HAND_WRITTEN_MARKER) :]
-        else:
-            # A report edited by hand without the marker: keep it beside the new one, never overwrite it.
-            earlier_copy = unused_name(report.with_name("adaptation.earlier.md"))
-            report.rename(earlier_copy)
-            print(f"kept the earlier report as {earlier_copy}")
-    # The marker ends every report, so the next rewrite keeps whatever is written below it.
-    report.write_text(text + hand_written)
-    return report
 
 
 def build_specs(args: argparse.Namespace) -> list[RunSpec]:

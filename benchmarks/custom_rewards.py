@@ -22,7 +22,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from adaptation import RunSpec, read_rows, run_grid
+from adaptation import RunSpec, run_grid
+from adaptation_report import read_rows
 from dm_control.utils.rewards import tolerance
 
 from sb3_latent.bfm.pretrained import PRETRAINED_DIR

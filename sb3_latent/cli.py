@@ -4,7 +4,8 @@ A CLI builds its parser with :class:`ArgumentParser` and its module ends with
 ``run_cli(main)``. A bad argument, file or number then prints ``<prog>: error: <message>``
 on one line of stderr and exits with status 2 (argparse's own status for a bad argument),
 instead of a usage block or a traceback; ``--debug`` keeps the traceback. ``main`` itself,
-called from Python, raises as before.
+called from Python, raises as before. :func:`unused_name` names a file that a command moves
+aside (an earlier log or report) so that it never replaces another.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NoReturn
 
 #: What counts as bad input (a ``CheckpointError`` or ``DatasetError`` is a ``ValueError``; a
@@ -95,3 +97,12 @@ def int_at_least(low: int) -> Callable[[str], int]:
 
     parse.__name__ = f"int >= {low}"
     return parse
+
+
+def unused_name(path: Path) -> Path:
+    """``path``, or ``<stem>_2<suffix>``, ``_3``, ... if taken: a log moved aside never replaces another."""
+    candidate, n = path, 1
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}_{n}{path.suffix}")
+    return candidate

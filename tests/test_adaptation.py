@@ -61,7 +61,9 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
 
     report = out / "adaptation.md"
     generated = report.read_text()
-    assert generated.endswith(load_benchmark().HAND_WRITTEN_MARKER + "\n")  # a report is born with the marker
+    assert generated.endswith(
+        load_benchmark("adaptation_report").HAND_WRITTEN_MARKER + "\n"
+    )  # a report is born with the marker
     report.write_text(generated + "\n## Reading\nnotes written by hand\n")
     result = run(out, bfm_path)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -74,7 +76,7 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
 
     # A report edited by hand without the marker is kept beside the new one, not overwritten.
     report.write_text("edited by hand\n")
-    load_benchmark().write_report(out / "runs.csv", "python benchmarks/adaptation.py ...")
+    load_benchmark("adaptation_report").write_report(out / "runs.csv", "python benchmarks/adaptation.py ...")
     assert (out / "adaptation.earlier.md").read_text() == "edited by hand\n"
     assert "| lola | 0 |" in report.read_text()
 
@@ -83,6 +85,8 @@ def load_benchmark(name: str = "adaptation"):
     """A script of ``benchmarks/`` as a module."""
     import importlib.util
 
+    if str(SCRIPT.parent) not in sys.path:
+        sys.path.insert(0, str(SCRIPT.parent))  # where Python puts a script's folder: its imports of the others
     spec = importlib.util.spec_from_file_location(f"{name}_benchmark", SCRIPT.with_name(f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
@@ -163,11 +167,67 @@ def test_budgets_that_the_grid_cannot_honour_are_refused(flags, message, tmp_pat
 
 
 def test_variants_on_part_of_the_grid_are_reported_apart():
-    adaptation = load_benchmark()
+    adaptation = load_benchmark("adaptation_report")
     rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]
     rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
     assert adaptation.split_variants(rows) == (["lola", "rela"], ["rela[trust_region_min_cos=0.99]"])
     assert adaptation.split_variants(rows[:12]) == (["lola", "rela"], [])
+
+
+def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path):
+    report = load_benchmark("adaptation_report")
+    rows = []
+    # walker: lola gains +10% on both tasks; pointmass: lola +30%, rela -20% (evaluated at 0 and 5 episodes only).
+    for domain, task, algo, gain, last in [
+        ("walker", "walk", "lola", 10.0, 20),
+        ("walker", "run", "lola", 10.0, 20),
+        ("pointmass_maze", "loop", "lola", 30.0, 20),
+        ("pointmass_maze", "loop", "rela", -20.0, 5),
+    ]:
+        for seed in (0, 1):
+            for episodes in (0, last // 2, last):
+                pct = gain if episodes == last else 0.0
+                rows.append(
+                    {
+                        "bfm": f"{domain}_fb",
+                        "task": f"sb3_latent/{domain}-{task}-v0",
+                        "algo": algo,
+                        "seed": seed,
+                        "episodes": episodes,
+                        "env_steps": 1000 * episodes,
+                        "return_mean": 100.0 + pct,
+                        "return_std": 1.0,
+                        "zero_shot": 100.0,
+                        "improvement_pct": pct,
+                        "cos_sim_zr": 1.0,
+                        "wall_s": 1.0,
+                    }
+                )
+    for domain in ("walker", "pointmass_maze"):
+        grid = tmp_path / domain
+        grid.mkdir()
+        with (grid / "runs.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=report.FIELDS)
+            writer.writeheader()
+            writer.writerows(r for r in rows if r["bfm"] == f"{domain}_fb")
+    out = tmp_path / "summary" / "summary.md"
+    report.write_summary([tmp_path / "walker", tmp_path / "pointmass_maze"], out, "cmd")
+    table = {
+        tuple(c.strip() for c in line.split("|")[1:4]): line.split("|")[4:]
+        for line in out.read_text().splitlines()
+        if line.startswith("| ") and "IQM" not in line
+    }
+    assert table[("walker (`walker_fb`)", "lola", "20")][-2].strip() == "+10.0 [+10.0, +10.0]"
+    assert table[("pointmass_maze (`pointmass_maze_fb`)", "rela", "5")][-2].strip() == "-20.0 [-20.0, -20.0]"
+    # Over all tasks: lola's 6 runs at their final budget (4 at +10, 2 at +30); the IQM trims one run at each end.
+    all_lola = table[("all (3 tasks)", "lola", "20")]
+    assert [c.strip() for c in all_lola[:2]] == ["3", "6"] and all_lola[-2].strip().startswith("+15.0 [")
+    assert (out.with_suffix(".png")).is_file()
+    out.write_text(out.read_text() + "hand-written reading\n")
+    report.write_summary([tmp_path / "walker"], out, "cmd")
+    assert "hand-written reading" in out.read_text() and "pointmass_maze (" not in out.read_text()
+    with pytest.raises(FileNotFoundError, match="runs.csv"):
+        report.write_summary([tmp_path / "nowhere"], out, "cmd")
 
 
 def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeypatch):

@@ -47,7 +47,7 @@ from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
 from sb3_latent.bfm.psm import PSMModel, PSMTrainer
 from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer, NonFiniteTrainingError
 from sb3_latent.bfm.zero_shot import evaluate_latents, infer_task_z
-from sb3_latent.cli import ArgumentParser, int_at_least, run_cli
+from sb3_latent.cli import ArgumentParser, int_at_least, run_cli, unused_name
 
 #: model name -> (frozen model class, trainer class)
 MODELS: dict[str, tuple[type[BaseBFM], type[BaseTrainer]]] = {
@@ -156,15 +156,6 @@ def load_dataset(folders: list[str], max_episodes: int | None, domain: str | Non
                     + (f" for domain {domain}" if domain else f" as in {folders[0]}")
                 )
     return {field.name: np.concatenate([getattr(p, field.name) for p in parts]) for field in dataclasses.fields(parts[0])}
-
-
-def unused_name(path: Path) -> Path:
-    """``path``, or ``<stem>_2<suffix>``, ``_3``, ... if taken: a log moved aside never replaces another."""
-    candidate, n = path, 1
-    while candidate.exists():
-        n += 1
-        candidate = path.with_name(f"{path.stem}_{n}{path.suffix}")
-    return candidate
 
 
 def _set_aside_rows_after(eval_file: Path, updates: int) -> None:
