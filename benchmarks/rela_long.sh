@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# ReLA past its early drop (issue 22, part 2), with the shipped models, on local Ray (extra arguments go to every
+# adaptation.py call, e.g. --address <ray address> for a cluster). Every call skips the runs already in its CSV.
+#
+#   bash benchmarks/rela_long.sh sweep   # UTD (gradient_steps 1, 4) x actor delay (policy_delay 1, 4), 10 episodes,
+#                                        # one task per domain, seeds 100-101 (apart from the long runs' seeds)
+#   bash benchmarks/rela_long.sh long    # 50 episodes, evaluated every 5, on 2 tasks per domain, 2 seeds: ReLA with
+#                                        # each domain's settings, its trust region and z-acceptance variants, LoLA at
+#                                        # the same env-step budget, and TD3(I) on one task per domain, one seed
+#
+# A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
+# RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
+# benchmarks/rank_sweep.py ranks a sweep folder's variants. UTD 8 is left out: it costs 8x per env step.
+set -euo pipefail
+stage=${1:?usage: rela_long.sh sweep|long [adaptation.py arguments]}
+shift
+mp="--matmul-precision medium"
+declare -A sweep_task=([pointmass_maze]=reach_top_left [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
+declare -A long_tasks=([pointmass_maze]=reach_top_left,loop [walker]=walk,run [cheetah]=walk_backward,run [quadruped]=stand,walk)
+declare -A td3_task=([pointmass_maze]=loop [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
+for domain in pointmass_maze walker cheetah quadruped; do
+  base="--preset cpu --bfm ${domain}_fb --domain $domain --ray $mp"
+  if [ "$stage" = sweep ]; then
+    python benchmarks/adaptation.py $base --algos rela --tasks "${sweep_task[$domain]}" --seeds 2 --seed-offset 100 \
+      --episodes 10 --eval-every 5 --set gradient_steps=1,4 --set policy_delay=1,4 \
+      --out benchmarks/results/rela_sweep/$domain "$@"
+  elif [ "$stage" = long ]; then
+    var=RELA_SET_$domain
+    long="$base --episodes 50 --eval-every 5 --out benchmarks/results/rela_long/$domain"
+    python benchmarks/adaptation.py $long --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 ${!var:-} "$@"
+    python benchmarks/adaptation.py $long --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 ${!var:-} \
+      --set trust_region_min_cos=0.99 "$@"
+    python benchmarks/adaptation.py $long --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 ${!var:-} \
+      --set z_acceptance=base "$@"
+    python benchmarks/adaptation.py $long --algos lola --tasks "${long_tasks[$domain]}" --seeds 2 "$@"
+    python benchmarks/adaptation.py $long --algos td3_init --tasks "${td3_task[$domain]}" --seeds 1 "$@"
+  else
+    echo "rela_long.sh: unknown stage $stage (sweep or long)" >&2
+    exit 2
+  fi
+done
+if [ "$stage" = long ]; then
+  python benchmarks/adaptation_report.py benchmarks/results/rela_long/{pointmass_maze,walker,cheetah,quadruped} \
+    --out benchmarks/results/rela_long/summary.md
+fi
