@@ -41,7 +41,7 @@ from sb3_latent.bfm import (
     evaluate_latents,
     load_bfm,
 )
-from sb3_latent.bfm.base import file_sha256, recover_interrupted_save
+from sb3_latent.bfm.checkpoint import file_sha256, recover_interrupted_save
 from sb3_latent.bfm.train import main as train_main
 from sb3_latent.data.collect import CollectConfig, collect
 from sb3_latent.data.exorl import load_transitions, read_episode

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from sb3_latent.bfm import CheckpointError, FBConfig, FBModel, FBTrainer, InferenceBuffer, OfflineReplay, load_bfm
-from sb3_latent.bfm import base as bfm_base
+from sb3_latent.bfm import checkpoint as bfm_checkpoint
 from sb3_latent.bfm.nn import project_to_cap, project_to_sphere
 from sb3_latent.bfm.trainer import TRAINER_FILE
 
@@ -242,7 +242,7 @@ def test_a_failed_save_keeps_the_old_checkpoint(checkpoint, monkeypatch):
     def broken(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(bfm_base, "save_torch_file", broken)
+    monkeypatch.setattr(bfm_checkpoint, "save_torch_file", broken)
     with pytest.raises(OSError, match="disk full"):
         make_model(seed=1).save(checkpoint)
     assert (checkpoint / "model.safetensors").read_bytes() == before
@@ -289,14 +289,14 @@ def test_zero_shot_inference_names_a_model_of_another_domain(checkpoint):
 
 def test_a_failed_swap_puts_the_old_folder_back(checkpoint, monkeypatch):
     (checkpoint / "README.md").write_text("notes")
-    real_rename = bfm_base.Path.rename
+    real_rename = bfm_checkpoint.Path.rename
 
     def rename(self, target):
         if self.name.startswith(".ckpt.") and not self.name.endswith(".old"):
             raise OSError("rename failed")  # the new folder cannot take the old one's place
         return real_rename(self, target)
 
-    monkeypatch.setattr(bfm_base.Path, "rename", rename)
+    monkeypatch.setattr(bfm_checkpoint.Path, "rename", rename)
     with pytest.raises(OSError, match="rename failed"):
         make_model(seed=1).save(checkpoint)
     monkeypatch.undo()

@@ -1,7 +1,8 @@
 """Behavioral foundation models: the shared interface, FB, HILP, PSM, checkpoints."""
 
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, bfm_fingerprint, load_bfm
+from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.buffer import OfflineReplay, TransitionBatch
+from sb3_latent.bfm.checkpoint import CheckpointError, InferenceBuffer, bfm_fingerprint, load_bfm
 from sb3_latent.bfm.fb import FBConfig, FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPConfig, HILPModel, HILPTrainer
 from sb3_latent.bfm.pretrained import load_pretrained

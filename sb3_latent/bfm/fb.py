@@ -12,8 +12,9 @@ from typing import Any, ClassVar
 
 import torch
 
-from sb3_latent.bfm.base import TensorLike, check_config_values, register_bfm
+from sb3_latent.bfm.base import TensorLike, check_config_values
 from sb3_latent.bfm.buffer import TransitionBatch
+from sb3_latent.bfm.checkpoint import register_bfm
 from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
 from sb3_latent.bfm.trainer import BaseTrainer
 from sb3_latent.bfm.two_tower import TwoTowerBFM

@@ -12,8 +12,8 @@ from typing import Any
 
 import torch
 
-from sb3_latent.bfm.base import register_bfm
 from sb3_latent.bfm.buffer import TransitionBatch
+from sb3_latent.bfm.checkpoint import register_bfm
 from sb3_latent.bfm.sf import SFConfig, SFModel, SFTrainer
 
 

@@ -30,14 +30,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_latent.bfm.base import (
+from sb3_latent.bfm.base import BaseBFM, TensorLike
+from sb3_latent.bfm.checkpoint import (
     BUFFER_FILE,
     CONFIG_FILE,
     WEIGHTS_FILE,
-    BaseBFM,
     CheckpointError,
     InferenceBuffer,
-    TensorLike,
+    load_bfm,
     read_safetensors,
 )
 from sb3_latent.bfm.nn import EnsembleLinear
@@ -701,7 +701,6 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", required=True, help="the folder to write")
     args = parser.parse_args(argv)
-    from sb3_latent.bfm.base import load_bfm
     from sb3_latent.bfm.pretrained import load_pretrained
 
     try:

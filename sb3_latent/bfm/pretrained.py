@@ -7,7 +7,8 @@ from pathlib import Path
 
 import torch
 
-from sb3_latent.bfm.base import BaseBFM, load_bfm
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.checkpoint import load_bfm
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 

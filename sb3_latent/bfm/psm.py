@@ -17,8 +17,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from sb3_latent.bfm.base import register_bfm
 from sb3_latent.bfm.buffer import TransitionBatch
+from sb3_latent.bfm.checkpoint import register_bfm
 from sb3_latent.bfm.fb import fb_loss_terms, orthonormality_loss
 from sb3_latent.bfm.nn import FeatureNetwork
 from sb3_latent.bfm.sf import SFConfig, SFModel, SFTrainer

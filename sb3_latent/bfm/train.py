@@ -40,8 +40,9 @@ import torch
 from stable_baselines3.common.logger import configure
 from tqdm import tqdm
 
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, InferenceBuffer, load_bfm, read_safetensors, recover_interrupted_save
+from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.buffer import OfflineReplay
+from sb3_latent.bfm.checkpoint import CheckpointError, InferenceBuffer, load_bfm, read_safetensors, recover_interrupted_save
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
 from sb3_latent.bfm.psm import PSMModel, PSMTrainer

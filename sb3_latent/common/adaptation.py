@@ -33,7 +33,8 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_latent.arguments import check_argument_types
-from sb3_latent.bfm.base import BaseBFM, CheckpointError, checked_fingerprint
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.checkpoint import CheckpointError, checked_fingerprint
 from sb3_latent.bfm.pretrained import resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.common.policies import bfm_actor_kwargs

@@ -23,7 +23,8 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecMonitor
 
 from sb3_latent.arguments import check_argument_types
-from sb3_latent.bfm.base import BaseBFM, checked_fingerprint
+from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.checkpoint import checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
 from sb3_latent.envs import EPISODE_STEPS
 from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
