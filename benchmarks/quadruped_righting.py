@@ -16,6 +16,7 @@ Usage: ``python benchmarks/quadruped_righting.py --data data/quadruped/rnd/buffe
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -111,6 +112,8 @@ def main(argv: list[str] | None = None) -> None:
 
     lines = [
         "# Quadruped: upright steps and rightings",
+        "",
+        f"Command: `python benchmarks/quadruped_righting.py {' '.join(sys.argv[1:] if argv is None else argv)}`",
         "",
         f"Upright: the torso's z-axis z-component above {UPRIGHT}. Starts down: the episode's first step has it below 0. "
         "Righted: of those, the share that is upright at a later step.",
