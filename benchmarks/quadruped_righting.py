@@ -103,7 +103,10 @@ def main(argv: list[str] | None = None) -> None:
         bfm = load_bfm(path)
         bfm.check_domain(STAND, "quadruped")
         z = bfm.project_z(infer_task_z(bfm, STAND)).reshape(1, -1)
-        policy = lambda obs, envs: bfm.act(obs, z.expand(len(obs), -1), deterministic=True).cpu().numpy()  # noqa: E731
+
+        def policy(obs: np.ndarray, envs: gym.vector.VectorEnv) -> np.ndarray:
+            return bfm.act(obs, z.expand(len(obs), -1), deterministic=True).cpu().numpy()
+
         sources.append((f"zero-shot stand policy of `{args.model}`", rollout_upright(policy, args.episodes, args.seed)))
     if args.model is not None or not args.data:
         sources.append(
