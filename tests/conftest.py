@@ -1,8 +1,12 @@
 """What the test modules share: the tiny FB model on pointmass (one builder), its saved
-checkpoint, the algorithms on the shipped model, and SB3's log folder inside pytest's tmp."""
+checkpoint, the algorithms on the shipped model, the scripts of benchmarks/ as modules, and the
+tools' folders inside pytest's tmp."""
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,7 @@ from sb3_latent.bfm.pretrained import PRETRAINED_DIR
 # Two cores are shared by the whole suite: one thread avoids oversubscription on tiny ops.
 torch.set_num_threads(1)
 
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 TASK = "sb3_latent/pointmass_maze-reach_top_left-v0"
 LATENT = "sb3_latent/pointmass_maze-reach_top_left-latent-v0"
 SMALL = dict(batch_size=32, seed=0)  # batch 256 by default; the critics keep their default widths
@@ -74,6 +79,24 @@ def tiny_fb_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("bfm") / "checkpoint"
     tiny_fb().save(path)
     return path
+
+
+def benchmark_module(name: str) -> types.ModuleType:
+    """The script ``benchmarks/<name>.py`` as a module, with its folder on ``sys.path`` (as when it runs: its imports
+    of the other scripts) and registered in ``sys.modules`` (where dataclasses look their module up)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def load_benchmark() -> Callable[[str], types.ModuleType]:
+    """:func:`benchmark_module`, the loader (called with the script's name in the tests)."""
+    return benchmark_module
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:

@@ -42,7 +42,7 @@ def run(out: Path, bfm: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(command, capture_output=True, text=True, timeout=900)
 
 
-def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
+def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path, load_benchmark):
     out = tmp_path / "grid"
     result = run(out, bfm_path, "--ray")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -81,21 +81,8 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path):
     assert "| lola | 0 |" in report.read_text()
 
 
-def load_benchmark(name: str = "adaptation"):
-    """A script of ``benchmarks/`` as a module."""
-    import importlib.util
-
-    if str(SCRIPT.parent) not in sys.path:
-        sys.path.insert(0, str(SCRIPT.parent))  # where Python puts a script's folder: its imports of the others
-    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", SCRIPT.with_name(f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_set_sweeps_the_grid_of_its_axes():
-    adaptation = load_benchmark()
+def test_set_sweeps_the_grid_of_its_axes(load_benchmark):
+    adaptation = load_benchmark("adaptation")
     points = adaptation.parse_sweep(["learning_rate=0.05,0.1", "lookahead_horizon=50,250"])
     assert points == [
         (("learning_rate", 0.05), ("lookahead_horizon", 50)),
@@ -111,10 +98,10 @@ def test_set_sweeps_the_grid_of_its_axes():
         adaptation.parse_sweep(["learning_rate"])
 
 
-def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
+def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter(load_benchmark):
     import math
 
-    adaptation = load_benchmark()
+    adaptation = load_benchmark("adaptation")
     points = adaptation.parse_sweep(["policy_kwargs.log_std_init=-2.3,-0.69"])
     assert points == [(("policy_kwargs.log_std_init", -2.3),), (("policy_kwargs.log_std_init", -0.69),)]
     spec = adaptation.RunSpec(
@@ -131,19 +118,19 @@ def test_a_dotted_key_sweeps_one_entry_of_a_dict_hyperparameter():
 
 
 @pytest.mark.parametrize("algo", ["lola", "rela", "rela_a", "td3_init", "td3_warm_start", "td3_warm_start_residual", "td3_z"])
-def test_every_zoo_algorithm_builds_from_its_yaml(algo, bfm_path):
+def test_every_zoo_algorithm_builds_from_its_yaml(algo, bfm_path, load_benchmark):
     """The grid reads the same YAML files as the zoo CLI, TD3-z's 2x1024 networks included."""
     from sb3_latent.zoo import algorithms
 
-    adaptation = load_benchmark()
+    adaptation = load_benchmark("adaptation")
     model, _ = adaptation.build_model(adaptation.RunSpec(str(bfm_path), "sb3_latent/pointmass_maze-loop-v0", algo, 0, 1, 1, 1))
     assert type(model) is algorithms()[algo]
     if algo == "td3_z":
         assert model.policy.net_args["net_arch"] == [1024, 1024]
 
 
-def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch):
-    adaptation = load_benchmark()
+def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch, load_benchmark):
+    adaptation = load_benchmark("adaptation")
     (tmp_path / "td3_z.yml").write_text('default:\n  policy_kwargs: "dict(net_arch=[64])"\n')
     monkeypatch.setattr("sb3_latent.zoo.ZOO_HYPERPARAMS_DIR", tmp_path)
     with pytest.raises(ValueError, match="td3_z.yml: policy_kwargs is the string"):
@@ -158,15 +145,15 @@ def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch):
         (["--eval-every", "0"], "--eval-every 0: expected >= 1"),
     ],
 )
-def test_budgets_that_the_grid_cannot_honour_are_refused(flags, message, tmp_path, capsys):
-    adaptation = load_benchmark()
+def test_budgets_that_the_grid_cannot_honour_are_refused(flags, message, tmp_path, capsys, load_benchmark):
+    adaptation = load_benchmark("adaptation")
     with pytest.raises(SystemExit):
         adaptation.main([*flags, "--out", str(tmp_path / "grid")])
     assert message in capsys.readouterr().err
     assert not (tmp_path / "grid").exists()
 
 
-def test_variants_on_part_of_the_grid_are_reported_apart():
+def test_variants_on_part_of_the_grid_are_reported_apart(load_benchmark):
     adaptation = load_benchmark("adaptation_report")
     rows = [{"algo": algo, "task": task, "seed": seed} for algo in ("lola", "rela") for task in "abc" for seed in (0, 1)]
     rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
@@ -174,7 +161,7 @@ def test_variants_on_part_of_the_grid_are_reported_apart():
     assert adaptation.split_variants(rows[:12]) == (["lola", "rela"], [])
 
 
-def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path):
+def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path, load_benchmark):
     report = load_benchmark("adaptation_report")
     rows = []
     # walker: lola gains +10% on both tasks; pointmass: lola +30%, rela -20% (evaluated at 0 and 5 episodes only).
@@ -230,12 +217,12 @@ def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tm
         report.write_summary([tmp_path / "nowhere"], out, "cmd")
 
 
-def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeypatch):
+def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeypatch, load_benchmark):
     """LoLA learns in blocks (one update = k x m x n env steps): an evaluation point must be
     labelled with its budget and the overshoot must not accumulate over the points."""
     import numpy as np
 
-    adaptation = load_benchmark()
+    adaptation = load_benchmark("adaptation")
 
     class BlockStepper:
         block = 2500  # LoLA's default update: 10 trajectories x 250 steps
@@ -260,7 +247,7 @@ def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeyp
     assert rows[-1]["env_steps"] == 20_000
 
 
-def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
+def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path, load_benchmark):
     rank_sweep = load_benchmark("rank_sweep")
     fields = ["bfm", "task", "algo", "seed", "episodes", "return_mean", "zero_shot"]
     rows = [
@@ -284,7 +271,7 @@ def test_rank_sweep_orders_variants_by_their_mean_final_gain(tmp_path):
     assert rank_sweep.parse_label("td3_init") == ("td3_init", {})
 
 
-def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
+def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns(load_benchmark):
     """Latent i runs from the same start as z_r's episode i, so sigma = 0 gives z_r's returns."""
     from sb3_latent.bfm import load_pretrained
 
@@ -297,7 +284,7 @@ def test_latent_landscape_at_sigma_zero_reproduces_the_zero_shot_returns():
     assert perturbed_cells[6].strip() == "0%"
 
 
-def test_goal_latents_of_the_start_room_reach_its_target():
+def test_goal_latents_of_the_start_room_reach_its_target(load_benchmark):
     """project(B(g)) for the best-rewarded buffer states of reach_top_left is the shipped
     model's own goal policy for that room: from the task's starts, in that room, it reaches."""
     from sb3_latent.bfm import load_pretrained
@@ -308,13 +295,13 @@ def test_goal_latents_of_the_start_room_reach_its_target():
     assert float(cells[4]) > 100
 
 
-def test_goal_latents_refuses_a_model_without_goal_latents(capsys):
+def test_goal_latents_refuses_a_model_without_goal_latents(capsys, load_benchmark):
     with pytest.raises(SystemExit):
         load_benchmark("goal_latents").main(["--bfm", "pointmass_maze_hilp"])
     assert "need FB's backward network B; this checkpoint holds a HILPModel" in capsys.readouterr().err
 
 
-def test_ab_compare_refuses_a_folder_that_is_not_a_checkout(tmp_path, capsys):
+def test_ab_compare_refuses_a_folder_that_is_not_a_checkout(tmp_path, capsys, load_benchmark):
     with pytest.raises(SystemExit):
         load_benchmark("ab_compare").main(["--base", str(tmp_path), "--workload", "fb"])
     assert f"--base {tmp_path.resolve()}: not a checkout of this package" in capsys.readouterr().err

@@ -475,9 +475,7 @@ def test_the_zoo_cli_prints_one_line_and_exits_2(monkeypatch, capsys):
         run_zoo_script(script, default_config=False)
 
 
-def test_a_benchmark_cli_prints_one_line_and_exits_2(tmp_path, capsys):
-    from test_adaptation import load_benchmark
-
+def test_a_benchmark_cli_prints_one_line_and_exits_2(tmp_path, capsys, load_benchmark):
     err = run_command(load_benchmark("rank_sweep").main, [str(tmp_path / "runs.csv")], capsys)
     assert "runs.csv" in err
 

@@ -1,21 +1,13 @@
 """benchmarks/quadruped_righting.py: the torso's upright value read from the stand reward."""
 
-import importlib.util
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "quadruped_righting.py"
-
 
 @pytest.fixture(scope="module")
-def righting():
-    spec = importlib.util.spec_from_file_location("quadruped_righting", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def righting(load_benchmark):
+    return load_benchmark("quadruped_righting")
 
 
 def test_upright_from_the_stand_reward_is_the_torso_z_axis(righting):

@@ -1,23 +1,15 @@
 """benchmarks/value_map.py: the value map of the shipped model over the maze."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from sb3_latent.bfm import load_pretrained
 from sb3_latent.envs.pointmass import in_free_space, room_of
 
-SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "value_map.py"
-
 
 @pytest.fixture(scope="module")
-def value_map():
-    spec = importlib.util.spec_from_file_location("value_map", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def value_map(load_benchmark):
+    return load_benchmark("value_map")
 
 
 def test_value_is_highest_in_the_target_room_and_undefined_in_walls(value_map):
