@@ -14,7 +14,8 @@ from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_finger
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
-from sb3_latent.rela.rela import z_step_accepted
+from sb3_latent.rela import rela as rela_module
+from sb3_latent.rela.rela import residual_fit, z_step_accepted
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -341,8 +342,49 @@ def test_z_acceptance_bad_arguments(bfm, kwargs, error, word):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, **kwargs)
 
 
+def test_residual_fit_is_the_explained_share_of_the_residual_target():
+    target = torch.linspace(-1.0, 1.0, 64).unsqueeze(1)
+    assert residual_fit(target + 3.0, target) == pytest.approx(1.0)  # a perfect fit, up to a constant
+    assert residual_fit(0.5 * target, target) == pytest.approx(0.75)  # 1 - Var(0.5 y) / Var(y)
+    assert residual_fit(torch.zeros_like(target), target) == 0.0  # an untrained residual
+    assert residual_fit(-target, target) == 0.0  # worse than nothing: clipped
+    assert residual_fit(target, torch.ones_like(target)) == 0.0  # a target with no variance
+    assert residual_fit(torch.full_like(target, math.nan), target) == 0.0
+
+
+@pytest.mark.parametrize("fit, moves", [(0.0, False), (1.0, True)])
+def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves):
+    """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step."""
+    common = dict(learning_rate=0.05, action_noise=noise(), **FAST)
+    plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
+    plain.learn(60)
+    fits = []
+    monkeypatch.setattr(rela_module, "residual_fit", lambda *args: fits.append(args) or fit)
+    scaled = ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **common)
+    critic_before = [p.clone() for p in scaled.critic.parameters()]
+    scaled.learn(60)
+    assert fits and all(res.shape == target.shape == (FAST["batch_size"], 1) for res, target in fits)
+    assert scaled.logger.name_to_value["train/z_step_scale"] == fit
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, scaled.critic.parameters(), strict=True))
+    if moves:
+        np.testing.assert_allclose(scaled.z, plain.z, rtol=1e-5, atol=1e-6)
+    else:
+        np.testing.assert_allclose(scaled.z, scaled.z_r, rtol=1e-5, atol=1e-6)
+        assert not np.allclose(plain.z, plain.z_r)
+
+
+def test_residual_fit_step_needs_the_residual_critic_and_z(bfm):
+    for kwargs in ({"adapt": "actor"}, {"residual_critic": False}):
+        with pytest.raises(ValueError, match="residual_fit_step"):
+            ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **kwargs)
+    with pytest.raises(TypeError, match="residual_fit_step"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step="yes")
+
+
 def test_early_drop_remedies_are_saved_and_loaded(bfm, tmp_path):
-    remedies = dict(critic_warmup_steps=5, trust_region_min_cos=0.9, z_acceptance="base", z_acceptance_tol=0.25)
+    remedies = dict(
+        critic_warmup_steps=5, trust_region_min_cos=0.9, z_acceptance="base", z_acceptance_tol=0.25, residual_fit_step=True
+    )
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.5, action_noise=noise(), **remedies, **FAST)
     model.learn(40)
     model.save(tmp_path / "rela.zip")

@@ -31,6 +31,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from sb3_latent.arguments import check_argument_types
@@ -61,6 +62,23 @@ def z_step_accepted(value_before: float, value_after: float, tol: float) -> bool
     return math.isfinite(value_after) and value_after >= value_before - tol
 
 
+def residual_fit(residual: th.Tensor, residual_target: th.Tensor) -> float:
+    """The fit of the residual critic on a batch, by which ReLA's ``residual_fit_step`` scales each z step:
+
+        rho = clip(1 - Var[y - Q_1(s, a)] / Var[y - psi(s, a, z_r)^T w_r], 0, 1),
+
+    the share of the variance of the residual's target y - psi(s, a, z_r)^T w_r that Q_res_1(s, a)
+    explains (SB3's ``explained_variance``), with y the TD target. 0 where the target has no
+    variance or the fit is not finite.
+
+    :param residual: Q_res_1(s, a) of the batch, ``[n, 1]``.
+    :param residual_target: y - psi(s, a, z_r)^T w_r of the batch, ``[n, 1]``.
+    :return: rho in [0, 1].
+    """
+    fit = explained_variance(residual.detach().cpu().numpy().ravel(), residual_target.detach().cpu().numpy().ravel())
+    return min(max(fit, 0.0), 1.0) if math.isfinite(fit) else 0.0
+
+
 class ReLA(BFMAdaptationMixin, TD3):
     """Residual Latent Adaptation (paper Section 3.1, Algorithm 1).
 
@@ -81,7 +99,8 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``
-    ``trust_region_min_cos`` and ``z_acceptance`` (three remedies for the early drop: see the parameters), ``adapt="actor"``
+    ``trust_region_min_cos``, ``z_acceptance`` and ``residual_fit_step`` (four remedies for the early drop: see the
+    parameters), ``adapt="actor"``
     (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
@@ -118,6 +137,12 @@ class ReLA(BFMAdaptationMixin, TD3):
         alone, so the residual critic, fitted on little data early on, can move z only where the
         pretrained critic does not value pi_z lower. Only with ``adapt="z"``; ``"base"`` needs
         ``residual_critic=True``.
+    :param residual_fit_step: if True, every z step is scaled by the residual critic's fit on
+        the batch (a fourth remedy for the early drop): z <- z + rho (z_step - z), before the
+        projection onto the sphere, with rho in [0, 1] the share of the residual's TD target
+        that Q_res_1 explains (:func:`residual_fit`). An untrained residual critic (rho ~ 0)
+        leaves z where it is; the steps grow as it learns the errors of the frozen base critic.
+        Logged as ``train/z_step_scale``. Only with ``adapt="z"`` and ``residual_critic=True``.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -167,6 +192,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         trust_region_min_cos: float | None = None,
         z_acceptance: str | None = None,
         z_acceptance_tol: float = 0.0,
+        residual_fit_step: bool = False,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -199,7 +225,11 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "gradient_steps": gradient_steps,
                 "policy_delay": policy_delay,
             },
-            bools={"residual_critic": residual_critic, "optimize_memory_usage": optimize_memory_usage},
+            bools={
+                "residual_critic": residual_critic,
+                "optimize_memory_usage": optimize_memory_usage,
+                "residual_fit_step": residual_fit_step,
+            },
         )
         env, _, latent = split_env(env)
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
@@ -216,6 +246,12 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.trust_region_min_cos = trust_region_min_cos
         self._check_z_acceptance(z_acceptance, z_acceptance_tol, adapt, residual_critic)
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
+        if residual_fit_step and (adapt != "z" or not residual_critic):
+            raise ValueError(
+                "residual_fit_step scales steps of the latent z by the residual critic's fit: it needs adapt='z' and "
+                f"residual_critic=True, got adapt={adapt!r}, residual_critic={residual_critic}"
+            )
+        self.residual_fit_step = residual_fit_step
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -322,7 +358,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        actor_losses, critic_losses = [], []
+        actor_losses, critic_losses, z_step_scales = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
@@ -356,13 +392,16 @@ class ReLA(BFMAdaptationMixin, TD3):
 
             if actor_step and critic_stepped:  # never move z on a critic that could not learn from this batch
                 actor_loss = -policy.actor_objective(data.next_observations, next_actions, next_base)
-                z_before = self.actor.z.detach().clone() if self.z_acceptance is not None else None
+                keep_z = self.z_acceptance is not None or self.residual_fit_step
+                z_before = self.actor.z.detach().clone() if keep_z else None
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
+                    if self.residual_fit_step:
+                        z_step_scales.append(self._scale_z_step(z_before, data, base_values, current_q[0], target_q))
                     self.actor.after_step()
                     if self.trust_region_min_cos is not None:
                         with th.no_grad():
                             self.actor.z.copy_(project_to_cap(self.actor.z, policy.z_r, self.trust_region_min_cos))
-                    if z_before is not None:
+                    if self.z_acceptance is not None:
                         value_before = -actor_loss if self.z_acceptance == "full" else next_base.mean()  # type: ignore[union-attr]
                         self._accept_or_restore_z(z_before, value_before.item(), data.next_observations, next_state_parts)
                     actor_losses.append(actor_loss.item())
@@ -378,7 +417,29 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.logger.record("train/nonfinite_skipped_actor", self._nonfinite_skips["actor"])
         if self.z_acceptance is not None:
             self.logger.record("train/z_rejected", self.z_rejections)
+        if z_step_scales:
+            self.logger.record("train/z_step_scale", np.mean(z_step_scales))
         self._record_adaptation()
+
+    def _scale_z_step(
+        self, z_before: th.Tensor, data: Any, base_values: th.Tensor | None, q_1: th.Tensor, target_q: th.Tensor
+    ) -> float:
+        """``residual_fit_step``: shrink the z step just taken to z_before + rho (z - z_before), with
+        rho the :func:`residual_fit` of the batch (before the critic step on it).
+
+        :param z_before: z before the step.
+        :param data: the batch (its observations and actions give the base values where not cached).
+        :param base_values: psi(s, a, z_r)^T w_r of the batch, or None (then computed here).
+        :param q_1: Q_1(s, a) = psi(s, a, z_r)^T w_r + Q_res_1(s, a) of the batch.
+        :param target_q: the TD target y of the batch.
+        :return: rho.
+        """
+        with th.no_grad():
+            if base_values is None:
+                base_values = self.policy.base_q(data.observations, data.actions)
+            rho = residual_fit(q_1 - base_values, target_q - base_values)
+            self.actor.z.copy_(z_before + rho * (self.actor.z - z_before))
+        return rho
 
     def _accept_or_restore_z(
         self, z_before: th.Tensor, value_before: float, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None
