@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_fingerprint, task_reward_weights
@@ -352,20 +354,31 @@ def test_residual_fit_is_the_explained_share_of_the_residual_target():
     assert residual_fit(torch.full_like(target, math.nan), target) == 0.0
 
 
+@pytest.mark.parametrize("cached", [True, False], ids=["cached", "plain-buffer"])
 @pytest.mark.parametrize("fit, moves", [(0.0, False), (1.0, True)])
-def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves):
-    """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step."""
+def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves, cached):
+    """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step.
+    The fit is taken of the residual critic's output before its step, with the base values cached
+    by ReLA's buffer or computed (a plain SB3 buffer)."""
     common = dict(learning_rate=0.05, action_noise=noise(), **FAST)
+    if not cached:
+        common["replay_buffer_class"] = ReplayBuffer
     plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
     plain.learn(60)
-    fits = []
+    fits, batches = [], []
     monkeypatch.setattr(rela_module, "residual_fit", lambda *args: fits.append(args) or fit)
     scaled = ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **common)
-    critic_before = [p.clone() for p in scaled.critic.parameters()]
+    sample = scaled.replay_buffer.sample
+    scaled.replay_buffer.sample = lambda *args, **kwargs: batches.append(sample(*args, **kwargs)) or batches[-1]
+    first_critic = copy.deepcopy(scaled.critic)
     scaled.learn(60)
-    assert fits and all(res.shape == target.shape == (FAST["batch_size"], 1) for res, target in fits)
+    assert len(fits) == len(batches) > 0
+    with torch.no_grad():  # the first fit: Q_res_1 of the first batch under the untrained critic
+        expected = first_critic.q1_forward(batches[0].observations, batches[0].actions)
+    torch.testing.assert_close(fits[0][0], expected, rtol=1e-4, atol=1e-5)
+    assert fits[0][1].shape == (FAST["batch_size"], 1)
     assert scaled.logger.name_to_value["train/z_step_scale"] == fit
-    assert any(not torch.equal(a, b) for a, b in zip(critic_before, scaled.critic.parameters(), strict=True))
+    assert any(not torch.equal(a, b) for a, b in zip(first_critic.parameters(), scaled.critic.parameters(), strict=True))
     if moves:
         np.testing.assert_allclose(scaled.z, plain.z, rtol=1e-5, atol=1e-6)
     else:

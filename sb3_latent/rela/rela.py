@@ -383,6 +383,9 @@ class ReLA(BFMAdaptationMixin, TD3):
                 self.target_policy_noise,
                 self.target_noise_clip,
             )
+            if base_values is None and self.residual_fit_step:  # computed once: q_values and the fit both need it
+                with th.no_grad():
+                    base_values = policy.base_q(data.observations, data.actions)
             current_q = policy.q_values(data.observations, data.actions, base_values)
             critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
@@ -396,7 +399,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 z_before = self.actor.z.detach().clone() if keep_z else None
                 if self._optimizer_step("actor", self.actor.optimizer, actor_loss):
                     if self.residual_fit_step:
-                        z_step_scales.append(self._scale_z_step(z_before, data, base_values, current_q[0], target_q))
+                        z_step_scales.append(self._scale_z_step(z_before, base_values, current_q[0], target_q))
                     self.actor.after_step()
                     if self.trust_region_min_cos is not None:
                         with th.no_grad():
@@ -421,22 +424,17 @@ class ReLA(BFMAdaptationMixin, TD3):
             self.logger.record("train/z_step_scale", np.mean(z_step_scales))
         self._record_adaptation()
 
-    def _scale_z_step(
-        self, z_before: th.Tensor, data: Any, base_values: th.Tensor | None, q_1: th.Tensor, target_q: th.Tensor
-    ) -> float:
+    def _scale_z_step(self, z_before: th.Tensor, base_values: th.Tensor, q_1: th.Tensor, target_q: th.Tensor) -> float:
         """``residual_fit_step``: shrink the z step just taken to z_before + rho (z - z_before), with
         rho the :func:`residual_fit` of the batch (before the critic step on it).
 
         :param z_before: z before the step.
-        :param data: the batch (its observations and actions give the base values where not cached).
-        :param base_values: psi(s, a, z_r)^T w_r of the batch, or None (then computed here).
+        :param base_values: psi(s, a, z_r)^T w_r of the batch.
         :param q_1: Q_1(s, a) = psi(s, a, z_r)^T w_r + Q_res_1(s, a) of the batch.
         :param target_q: the TD target y of the batch.
         :return: rho.
         """
         with th.no_grad():
-            if base_values is None:
-                base_values = self.policy.base_q(data.observations, data.actions)
             rho = residual_fit(q_1 - base_values, target_q - base_values)
             self.actor.z.copy_(z_before + rho * (self.actor.z - z_before))
         return rho
