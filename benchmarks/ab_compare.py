@@ -14,7 +14,9 @@ Workloads:
 - ``rela``: ReLA's ``learn`` env steps/s at UTD 1 with its defaults on the shipped pointmass
   model, after 100 warm-up steps;
 - ``lola``: LoLA's ``learn`` env steps/s with its defaults on the shipped pointmass model, after
-  one warm-up update.
+  one warm-up update;
+- ``lola_cheetah``: the same on cheetah run with the shipped cheetah model (the domain whose
+  physics is cheapest, so where the per-step cost of the batched env shows most).
 
 Usage::
 
@@ -85,6 +87,15 @@ model.learn(2500)
 start = time.perf_counter()
 model.learn(50_000, reset_num_timesteps=False)
 print(50_000 / (time.perf_counter() - start))
+""",
+    "lola_cheetah": PROLOGUE
+    + r"""
+from sb3_latent import LoLA
+model = LoLA("BFMPolicy", "sb3_latent/cheetah-run-latent-v0", seed=0)
+model.learn(2500)
+start = time.perf_counter()
+model.learn(30_000, reset_num_timesteps=False)
+print(30_000 / (time.perf_counter() - start))
 """,
 }
 

@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from dm_control.rl.control import PhysicsError
 
 import sb3_latent  # noqa: F401
 from sb3_latent.envs import DMCVectorEnv, env_id
@@ -93,3 +94,15 @@ def test_shape_errors():
         envs.step(np.zeros((2, 5), np.float32))
     with pytest.raises(ValueError, match="seeds"):
         envs.reset(seed=[1, 2, 3])
+
+
+@pytest.mark.parametrize("id", [env_id("walker", "walk"), env_id("quadruped", "walk")])
+def test_diverging_copy_raises_physics_error(id):
+    single = gym.make(id).unwrapped
+    single.reset(seed=0)
+    state = single.get_state().copy()
+    state[len(state) // 2 :] = 1e30  # velocities MuJoCo cannot integrate
+    envs = gym.make_vec(id, num_envs=2)
+    envs.reset(options={"state": np.stack([single.get_state(), state])})
+    with pytest.raises(PhysicsError, match="BADQACC"):
+        envs.step(np.zeros(envs.action_space.shape, dtype=np.float32))

@@ -1,16 +1,55 @@
 """Batched stepping of n copies of a task, bypassing the per-step overhead of ``control.Environment``."""
 
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import mujoco
 import numpy as np
+from dm_control.mujoco import engine
+from dm_control.rl import control
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sb3_latent.envs import pointmass
 from sb3_latent.envs.dmc_env import flatten_observation
 from sb3_latent.envs.suite import EPISODE_STEPS, check_action, check_state, make_physics_env
+
+
+def physics_stepper(physics: engine.Physics, n_sub_steps: int) -> Callable[[], None]:
+    """
+    ``physics.step(n_sub_steps)`` on MuJoCo handles fetched once.
+
+    dm_control's legacy stepping (Euler integrators) finishes the pending step with
+    ``mj_step2``, takes the remaining ``n_sub_steps - 1`` steps, then runs ``mj_step1`` so that
+    the fields derived from positions and velocities are up to date; a MuJoCo warning raised
+    during the step is a :class:`~dm_control.rl.control.PhysicsError`. The stepper does the
+    same, to the bit, without the attribute lookups and context manager of each
+    ``physics.step`` call (LoLA on cheetah: ``benchmarks/results/ab_compare/``). Other set-ups
+    (RK4, non-legacy stepping) get ``physics.step`` itself.
+
+    :param physics: a dm_control physics
+    :param n_sub_steps: physics steps per env step
+    :return: a function that takes one env step of the physics
+    """
+    if not physics.legacy_step or physics.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+        return lambda: physics.step(n_sub_steps)
+    model, data = physics.model.ptr, physics.data.ptr
+    warnings = data.warning.number  # a view: MuJoCo counts each warning's occurrences in it
+    before = np.empty_like(warnings)
+
+    def step() -> None:
+        np.copyto(before, warnings)
+        mujoco.mj_step2(model, data)
+        if n_sub_steps > 1:
+            mujoco.mj_step(model, data, n_sub_steps - 1)
+        mujoco.mj_step1(model, data)
+        raised = warnings > before
+        if raised.any():
+            names = [name for name, new in zip(mujoco.mjtWarning.__members__, raised, strict=False) if new]
+            raise control.PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
+
+    return step
 
 
 class DMCVectorEnv(VectorEnv):
@@ -70,6 +109,8 @@ class DMCVectorEnv(VectorEnv):
             self._qvel = [data.qvel for _, data in self._mj]
             self._ctrl = [data.ctrl for _, data in self._mj]
             self._reward_fn = self.envs[0].task.reward_fn
+        else:
+            self._physics_steps = [physics_stepper(env.physics, env.n_sub_steps) for env in self.envs]
 
     def get_state(self) -> np.ndarray:
         """The physics states of all copies, shape ``[num_envs, state_size]``, float64."""
@@ -153,7 +194,7 @@ class DMCVectorEnv(VectorEnv):
             # What control.Environment.step does, without its TimeStep bookkeeping.
             physics, task = env.physics, env.task
             task.before_step(actions[i], physics)
-            physics.step(env.n_sub_steps)
+            self._physics_steps[i]()
             task.after_step(physics)
             rewards[i] = task.get_reward(physics)
             obs[i] = flatten_observation(task.get_observation(physics))
