@@ -171,13 +171,14 @@ def plot_maze_trajectories(csv_path: Path, algo: str, seed: int = 0) -> Path | N
 
 
 def split_variants(rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
-    """(algorithms run on the whole grid, variants run on only part of it). IQMs over different
-    runs are not comparable, so the variants (e.g. a remedy tried on 3 of 7 tasks) get their own
-    plot and table, next to their base algorithm on the same runs."""
-    grids = {algo: {(r["task"], r["seed"]) for r in rows if r["algo"] == algo} for algo in sorted({r["algo"] for r in rows})}
-    largest = max(len(cells) for cells in grids.values())
-    full = [algo for algo, cells in grids.items() if len(cells) == largest]
-    return full, [algo for algo in grids if algo not in full]
+    """(algorithms run on every task of the grid, variants run on only some of its tasks). IQMs
+    over different tasks are not comparable, so the variants (e.g. a remedy tried on 3 of 7 tasks)
+    get their own plot and table, next to their base algorithm on the same runs. An algorithm
+    run on every task with fewer seeds (a costly baseline) stays with the others."""
+    tasks = {algo: {r["task"] for r in rows if r["algo"] == algo} for algo in sorted({r["algo"] for r in rows})}
+    largest = max(len(cells) for cells in tasks.values())
+    full = [algo for algo, cells in tasks.items() if len(cells) == largest]
+    return full, [algo for algo in tasks if algo not in full]
 
 
 def improvement_lines(rows: list[dict[str, Any]], improvement: dict[str, dict[int, tuple[float, float, float]]]) -> list[str]:

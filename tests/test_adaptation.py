@@ -159,6 +159,8 @@ def test_variants_on_part_of_the_grid_are_reported_apart(load_benchmark):
     rows += [{"algo": "rela[trust_region_min_cos=0.99]", "task": "a", "seed": seed} for seed in (0, 1)]
     assert adaptation.split_variants(rows) == (["lola", "rela"], ["rela[trust_region_min_cos=0.99]"])
     assert adaptation.split_variants(rows[:12]) == (["lola", "rela"], [])
+    one_seed = [row for row in rows[:12] if row["algo"] == "lola" or row["seed"] == 0]
+    assert adaptation.split_variants(one_seed) == (["lola", "rela"], [])
 
 
 def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path, load_benchmark):
