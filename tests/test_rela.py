@@ -354,13 +354,16 @@ def test_residual_fit_is_the_explained_share_of_the_residual_target():
     assert residual_fit(torch.full_like(target, math.nan), target) == 0.0
 
 
-@pytest.mark.parametrize("cached", [True, False], ids=["cached", "plain-buffer"])
+@pytest.mark.parametrize(
+    "cached, trust_region", [(True, None), (False, None), (True, 0.99)], ids=["cached", "plain-buffer", "trust-region"]
+)
 @pytest.mark.parametrize("fit, moves", [(0.0, False), (1.0, True)])
-def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves, cached):
-    """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step.
-    The fit is taken of the residual critic's output before its step, with the base values cached
-    by ReLA's buffer or computed (a plain SB3 buffer)."""
-    common = dict(learning_rate=0.05, action_noise=noise(), **FAST)
+def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves, cached, trust_region):
+    """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step
+    (with the trust region too: the scaled step is then projected onto the cap). The fit is taken
+    of the residual critic's output before its step, with the base values cached by ReLA's buffer
+    or computed (a plain SB3 buffer)."""
+    common = dict(learning_rate=0.05, action_noise=noise(), trust_region_min_cos=trust_region, **FAST)
     if not cached:
         common["replay_buffer_class"] = ReplayBuffer
     plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
