@@ -142,7 +142,8 @@ class ReLA(BFMAdaptationMixin, TD3):
         projection onto the sphere, with rho in [0, 1] the share of the residual's TD target
         that Q_res_1 explains (:func:`residual_fit`). An untrained residual critic (rho ~ 0)
         leaves z where it is; the steps grow as it learns the errors of the frozen base critic.
-        Logged as ``train/z_step_scale``. Only with ``adapt="z"`` and ``residual_critic=True``.
+        Logged as ``train/z_step_scale``. With ``trust_region_min_cos`` too, the scaled step is
+        projected onto the cap. Only with ``adapt="z"`` and ``residual_critic=True``.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
