@@ -45,6 +45,23 @@ assert pathlib.Path(sb3_latent.__file__).resolve().is_relative_to(checkout), f"i
 torch.set_num_threads(1)
 """
 
+
+def lola_workload(latent_id: str, steps: int) -> str:
+    """The workload timing LoLA's ``learn`` on ``latent_id`` with its defaults: ``steps`` env steps
+    after 2500 warm-up steps."""
+    return (
+        PROLOGUE
+        + f"""
+from sb3_latent import LoLA
+model = LoLA("BFMPolicy", "{latent_id}", seed=0)
+model.learn(2500)
+start = time.perf_counter()
+model.learn({steps}, reset_num_timesteps=False)
+print({steps} / (time.perf_counter() - start))
+"""
+    )
+
+
 # The workloads run against any checkout, older ones included, so they spell out their configs
 # (the fb one is pretrain_speed.py's comparison config) instead of importing them from a script.
 WORKLOADS = {
@@ -79,24 +96,8 @@ start = time.perf_counter()
 model.learn(1500, reset_num_timesteps=False)
 print(1500 / (time.perf_counter() - start))
 """,
-    "lola": PROLOGUE
-    + r"""
-from sb3_latent import LoLA
-model = LoLA("BFMPolicy", "sb3_latent/pointmass_maze-reach_top_left-latent-v0", seed=0)
-model.learn(2500)
-start = time.perf_counter()
-model.learn(50_000, reset_num_timesteps=False)
-print(50_000 / (time.perf_counter() - start))
-""",
-    "lola_cheetah": PROLOGUE
-    + r"""
-from sb3_latent import LoLA
-model = LoLA("BFMPolicy", "sb3_latent/cheetah-run-latent-v0", seed=0)
-model.learn(2500)
-start = time.perf_counter()
-model.learn(30_000, reset_num_timesteps=False)
-print(30_000 / (time.perf_counter() - start))
-""",
+    "lola": lola_workload("sb3_latent/pointmass_maze-reach_top_left-latent-v0", 50_000),
+    "lola_cheetah": lola_workload("sb3_latent/cheetah-run-latent-v0", 30_000),
 }
 
 
