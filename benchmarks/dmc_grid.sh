@@ -2,8 +2,8 @@
 # The paper's adaptation protocol on the 12 locomotion tasks with the shipped models (cpu budgets, 3 seeds):
 # LoLA 20 episodes, ReLA 5, TD3(I) and WSRL 3, ReLA with the trust region and the residual-fit step 5 (1 seed), one grid
 # folder per domain, then the summary of those grids and the pointmass grid (benchmarks/first_results.sh) by domain and
-# over all 19 tasks. Every call skips the runs already in its CSV, so the script resumes where it stopped. Extra arguments go to every adaptation.py call, e.g.
-# --address <ray address> for a cluster.
+# over all 19 tasks. Every call skips the runs already in its CSV, so the script resumes where it stopped. Extra
+# arguments go to every adaptation.py call, e.g. --address <ray address> for a cluster.
 set -euo pipefail
 mp="--matmul-precision medium"
 for domain in walker cheetah quadruped; do
