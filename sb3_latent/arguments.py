@@ -13,16 +13,25 @@ from typing import Any
 import numpy as np
 
 
-def check_argument_types(owner: str, ints: dict[str, Any] | None = None, bools: dict[str, Any] | None = None) -> None:
+def check_argument_types(
+    owner: str,
+    ints: dict[str, Any] | None = None,
+    bools: dict[str, Any] | None = None,
+    numbers: dict[str, Any] | None = None,
+) -> None:
     """Raise a ``TypeError`` naming the first argument of the wrong type.
 
     :param owner: what takes the arguments (named in the message), e.g. ``"ReLA"``.
     :param ints: arguments that must be ints (not bools, not floats such as ``1.0``).
     :param bools: arguments that must be bools (not strings such as ``"false"``, nor 0 / 1).
+    :param numbers: arguments that must be ints or floats (not bools, not strings such as ``"0.1"``).
     """
     for name, value in (ints or {}).items():
         if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
             raise TypeError(f"{owner}: {name} must be an int, got {value!r}")
+    for name, value in (numbers or {}).items():
+        if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{owner}: {name} must be a number, got {value!r}")
     for name, value in (bools or {}).items():
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"{owner}: {name} must be a bool (true or false in YAML), got {value!r}")

@@ -248,6 +248,18 @@ def test_trust_region_keeps_z_near_z_r(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=1.5)
     with pytest.raises(ValueError, match="adapt='z'"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=0.9, adapt="actor")
+    with pytest.raises(ValueError, match="z_init='zero_shot'"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=0.9, z_init="random")
+    with pytest.raises(TypeError, match="trust_region_min_cos"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=True)
+
+
+@pytest.mark.parametrize("key, value", [("adapt", "actor"), ("residual_critic", False)])
+def test_the_variants_checks_cannot_be_bypassed_through_policy_kwargs(bfm, key, value):
+    """adapt and residual_critic decide which remedies can work: as policy_kwargs keys they
+    would replace ReLA's checked arguments, so that a remedy on z would silently do nothing."""
+    with pytest.raises(ValueError, match=key):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, trust_region_min_cos=0.9, policy_kwargs={key: value})
 
 
 def test_z_step_accepted_keeps_gains_and_drops_within_the_tolerance():
@@ -312,18 +324,19 @@ def test_z_acceptance_never_lets_the_estimate_drop(bfm, mode):
     assert np.linalg.norm(tested.z) == pytest.approx(np.sqrt(bfm.z_dim), rel=1e-5)
 
 
-def test_z_acceptance_that_accepts_every_step_changes_nothing(bfm):
+@pytest.mark.parametrize("mode", ["full", "base"])
+def test_z_acceptance_that_accepts_every_step_changes_nothing(bfm, mode):
     """The test itself draws no randomness and changes nothing: with a tolerance no step
     reaches, the run is the plain run (same seed, same z)."""
     common = dict(learning_rate=0.05, action_noise=noise(), **FAST)
     plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
     plain.learn(100)
-    tested = ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_acceptance="base", z_acceptance_tol=1e9, **common)
+    tested = ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_acceptance=mode, z_acceptance_tol=1e9, **common)
     tested.learn(100)
     assert tested.z_rejections == 0
+    assert tested.logger.name_to_value["train/z_rejected"] == 0
     np.testing.assert_array_equal(tested.z, plain.z)
     assert not np.allclose(plain.z, plain.z_r)
-    assert "train/z_rejected" not in plain.logger.name_to_value
 
 
 @pytest.mark.parametrize(
@@ -361,8 +374,8 @@ def test_residual_fit_is_the_explained_share_of_the_residual_target():
 def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, moves, cached, trust_region):
     """A fit of 0 leaves z at z_r while the critic learns; a fit of 1 is plain ReLA, step for step
     (with the trust region too: the scaled step is then projected onto the cap). The fit is taken
-    of the residual critic's output before its step, with the base values cached by ReLA's buffer
-    or computed (a plain SB3 buffer)."""
+    of the residual critic's output before its step against the residual's target y - psi^T w_r,
+    with the base values cached by ReLA's buffer or computed (a plain SB3 buffer)."""
     common = dict(learning_rate=0.05, action_noise=noise(), trust_region_min_cos=trust_region, **FAST)
     if not cached:
         common["replay_buffer_class"] = ReplayBuffer
@@ -371,15 +384,18 @@ def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, 
     fits, batches = [], []
     monkeypatch.setattr(rela_module, "residual_fit", lambda *args: fits.append(args) or fit)
     scaled = ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **common)
-    sample = scaled.replay_buffer.sample
+    sample, td_target, targets = scaled.replay_buffer.sample, scaled.policy.td_target, []
     scaled.replay_buffer.sample = lambda *args, **kwargs: batches.append(sample(*args, **kwargs)) or batches[-1]
+    scaled.policy.td_target = lambda *args: targets.append(td_target(*args)) or targets[-1]
     first_critic = copy.deepcopy(scaled.critic)
     scaled.learn(60)
     assert len(fits) == len(batches) > 0
-    with torch.no_grad():  # the first fit: Q_res_1 of the first batch under the untrained critic
-        expected = first_critic.q1_forward(batches[0].observations, batches[0].actions)
+    first = batches[0]
+    with torch.no_grad():  # the first fit: Q_res_1 of the first batch under the untrained critic...
+        expected = first_critic.q1_forward(first.observations, first.actions)
+        base = scaled.policy.base_q(first.observations, first.actions)
     torch.testing.assert_close(fits[0][0], expected, rtol=1e-4, atol=1e-5)
-    assert fits[0][1].shape == (FAST["batch_size"], 1)
+    torch.testing.assert_close(fits[0][1], targets[0] - base, rtol=1e-4, atol=1e-5)  # ...against y - psi^T w_r
     assert scaled.logger.name_to_value["train/z_step_scale"] == fit
     assert any(not torch.equal(a, b) for a, b in zip(first_critic.parameters(), scaled.critic.parameters(), strict=True))
     if moves:
@@ -387,6 +403,20 @@ def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, 
     else:
         np.testing.assert_allclose(scaled.z, scaled.z_r, rtol=1e-5, atol=1e-6)
         assert not np.allclose(plain.z, plain.z_r)
+
+
+def test_residual_fit_step_moves_z_by_the_fit_of_the_step(bfm):
+    """z <- z_before + rho (z_step - z_before), with rho the residual critic's fit: here the residual
+    explains half the target (rho = 1 - Var(y / 2) / Var(y) = 0.75)."""
+    model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **FAST)
+    z_before = model.actor.z.detach().clone()
+    z_step = torch.roll(z_before, 1)
+    with torch.no_grad():
+        model.actor.z.copy_(z_step)
+    target, base = torch.linspace(-1.0, 1.0, 32).unsqueeze(1), torch.full((32, 1), 2.0)
+    rho = model._scale_z_step(z_before, base, base + 0.5 * target, base + target)
+    assert rho == pytest.approx(0.75)
+    torch.testing.assert_close(model.actor.z.detach(), z_before + 0.75 * (z_step - z_before))
 
 
 def test_residual_fit_step_needs_the_residual_critic_and_z(bfm):
@@ -406,9 +436,29 @@ def test_early_drop_remedies_are_saved_and_loaded(bfm, tmp_path):
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gym.make(ENV_ID))
     assert {key: getattr(loaded, key) for key in remedies} == remedies
-    assert loaded.z_rejections == model.z_rejections
-    loaded.learn(20, reset_num_timesteps=False)
+
+
+def test_loaded_remedies_keep_acting(bfm, tmp_path):
+    """After loading, the acceptance test goes on rejecting (its count carries on) and the trust
+    region holds z on its cap (at this step size z leaves it without one: cos 0.72 after 80 steps)."""
+
+    def saved_and_loaded(**remedies) -> tuple[ReLA, ReLA]:
+        model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.5, action_noise=noise(), **remedies, **FAST)
+        model.learn(40)
+        model.save(tmp_path / "rela.zip")
+        return model, ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gym.make(ENV_ID))
+
+    model, loaded = saved_and_loaded(z_acceptance="base", z_acceptance_tol=1e-9)
+    assert loaded.z_rejections == model.z_rejections > 0
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded.z_rejections > model.z_rejections
     assert loaded.logger.name_to_value["train/z_rejected"] == loaded.z_rejections
+
+    model, loaded = saved_and_loaded(trust_region_min_cos=0.9)
+    loaded.learn(40, reset_num_timesteps=False)
+    z, z_r = loaded.z, loaded.z_r
+    assert not np.allclose(z, model.z)
+    assert np.dot(z, z_r) / (np.linalg.norm(z) * np.linalg.norm(z_r)) >= 0.9 - 1e-5
 
 
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):

@@ -98,10 +98,9 @@ class ReLA(BFMAdaptationMixin, TD3):
     frozen BFM gives of each transition; its samples pass it to those methods as arguments.
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
-    2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``
+    2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``,
     ``trust_region_min_cos``, ``z_acceptance`` and ``residual_fit_step`` (four remedies for the early drop: see the
-    parameters), ``adapt="actor"``
-    (ReLA-a: train all weights of a copy of the BFM actor instead of z).
+    parameters), ``adapt="actor"`` (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
     ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good
@@ -125,15 +124,16 @@ class ReLA(BFMAdaptationMixin, TD3):
         the sphere where its cosine similarity to z_r is at least this value (a trust region on
         z, the second remedy tried for the early drop). Why: the frozen base critic
         psi(s, a, z_r)^T w_r is the value of pi_{z_r}, so its action-gradient is a trustworthy
-        improvement direction only for policies close to pi_{z_r}. Only with ``adapt="z"``.
+        improvement direction only for policies close to pi_{z_r}. Only with ``adapt="z"`` and
+        ``z_init="zero_shot"``.
     :param z_acceptance: if set, an acceptance test of every z step (a third remedy for the
         early drop): after the step z -> z' (and the trust region's projection), the estimate
-        V of both latents at the actor batch's states s is compared, and z' is kept only if
+        V of both latents at the actor batch's next states s' is compared, and z' is kept only if
         V(z') >= V(z) - ``z_acceptance_tol`` (:func:`z_step_accepted`); otherwise z is restored
         (Adam's moments keep the rejected step's gradient) and the rejection counted
-        (``train/z_rejected``, :attr:`z_rejections`). ``"full"``: V(z) = E_s[psi(s, pi_z(s), z_r)^T w_r
-        + Q_res_1(s, pi_z(s))], the objective the step ascends, so only steps that overshoot it
-        are rejected; ``"base"``: V(z) = E_s[psi(s, pi_z(s), z_r)^T w_r], the frozen base critic
+        (``train/z_rejected``, :attr:`z_rejections`). ``"full"``: V(z) = E_s'[psi(s', pi_z(s'), z_r)^T w_r
+        + Q_res_1(s', pi_z(s'))], the objective the step ascends, so only steps that overshoot it
+        are rejected; ``"base"``: V(z) = E_s'[psi(s', pi_z(s'), z_r)^T w_r], the frozen base critic
         alone, so the residual critic, fitted on little data early on, can move z only where the
         pretrained critic does not value pi_z lower. Only with ``adapt="z"``; ``"base"`` needs
         ``residual_critic=True``.
@@ -172,7 +172,8 @@ class ReLA(BFMAdaptationMixin, TD3):
     :param adapt: ``"z"`` (ReLA) or ``"actor"`` (ReLA-a).
     :param stats_window_size: episodes averaged in the rollout logs.
     :param tensorboard_log: tensorboard folder.
-    :param policy_kwargs: extra arguments of the policy (e.g. ``critic_arch``).
+    :param policy_kwargs: extra arguments of the policy (e.g. ``critic_arch``; not ``adapt`` nor
+        ``residual_critic``, which are arguments of ReLA itself).
     :param verbose: verbosity.
     :param seed: seed of all generators (SB3's ``set_random_seed``).
     :param device: torch device.
@@ -231,27 +232,31 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "optimize_memory_usage": optimize_memory_usage,
                 "residual_fit_step": residual_fit_step,
             },
+            numbers={"z_acceptance_tol": z_acceptance_tol}
+            | ({} if trust_region_min_cos is None else {"trust_region_min_cos": trust_region_min_cos}),
+        )
+        for key in ("adapt", "residual_critic"):
+            if key in (policy_kwargs or {}):
+                raise ValueError(
+                    f"ReLA: {key} is ReLA's own argument (the checks of the variants need it), not a policy_kwargs key"
+                )
+        self._check_variants(
+            critic_warmup_steps,
+            trust_region_min_cos,
+            z_acceptance,
+            z_acceptance_tol,
+            residual_fit_step,
+            adapt,
+            residual_critic,
+            z_init,
         )
         env, _, latent = split_env(env)
         self._prepare(env if _init_setup_model else None, bfm, latent, z_init, warm_start_steps)
         if gamma is None and isinstance(self.bfm, BaseBFM):
             gamma = float(self.bfm.config.discount)
-        if critic_warmup_steps < 0:
-            raise ValueError(f"critic_warmup_steps={critic_warmup_steps}: expected >= 0")
         self.critic_warmup_steps = critic_warmup_steps
-        if trust_region_min_cos is not None:
-            if adapt != "z":
-                raise ValueError(f"trust_region_min_cos bounds the latent z: it needs adapt='z', got adapt={adapt!r}")
-            if not -1.0 <= trust_region_min_cos <= 1.0:
-                raise ValueError(f"trust_region_min_cos={trust_region_min_cos}: expected a cosine in [-1, 1]")
         self.trust_region_min_cos = trust_region_min_cos
-        self._check_z_acceptance(z_acceptance, z_acceptance_tol, adapt, residual_critic)
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
-        if residual_fit_step and (adapt != "z" or not residual_critic):
-            raise ValueError(
-                "residual_fit_step scales steps of the latent z by the residual critic's fit: it needs adapt='z' and "
-                f"residual_critic=True, got adapt={adapt!r}, residual_critic={residual_critic}"
-            )
         self.residual_fit_step = residual_fit_step
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
@@ -284,22 +289,44 @@ class ReLA(BFMAdaptationMixin, TD3):
         )
 
     @staticmethod
-    def _check_z_acceptance(z_acceptance: str | None, tol: Any, adapt: str, residual_critic: bool) -> None:
-        """Raise a ``ValueError`` (``TypeError`` for a tolerance that is not a number) naming the bad argument."""
-        if isinstance(tol, (bool, np.bool_)) or not isinstance(tol, (int, float, np.integer, np.floating)):
-            raise TypeError(f"ReLA: z_acceptance_tol must be a number, got {tol!r}")
+    def _check_variants(
+        critic_warmup_steps: int,
+        trust_region_min_cos: float | None,
+        z_acceptance: str | None,
+        tol: float,
+        residual_fit_step: bool,
+        adapt: str,
+        residual_critic: bool,
+        z_init: str,
+    ) -> None:
+        """Raise a ``ValueError`` naming the early-drop remedy whose value, or whose pairing with
+        ``adapt``, ``residual_critic`` or ``z_init``, cannot work (types are checked before)."""
+        if critic_warmup_steps < 0:
+            raise ValueError(f"critic_warmup_steps={critic_warmup_steps}: expected >= 0")
+        if trust_region_min_cos is not None and not -1.0 <= trust_region_min_cos <= 1.0:
+            raise ValueError(f"trust_region_min_cos={trust_region_min_cos}: expected a cosine in [-1, 1]")
         if not math.isfinite(tol) or tol < 0:
             raise ValueError(f"z_acceptance_tol={tol}: expected a finite tolerance >= 0")
-        if z_acceptance is None:
-            if tol != 0:
-                raise ValueError(f"z_acceptance_tol={tol} is used by the z acceptance test: set z_acceptance too")
-            return
-        if z_acceptance not in Z_ACCEPTANCE_MODES:
+        if z_acceptance is None and tol != 0:
+            raise ValueError(f"z_acceptance_tol={tol} is used by the z acceptance test: set z_acceptance too")
+        if z_acceptance is not None and z_acceptance not in Z_ACCEPTANCE_MODES:
             raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
-        if adapt != "z":
-            raise ValueError(f"z_acceptance tests steps of the latent z: it needs adapt='z', got adapt={adapt!r}")
-        if z_acceptance == "base" and not residual_critic:
-            raise ValueError("z_acceptance='base' judges z by the frozen base critic: it needs residual_critic=True")
+        on_z = {
+            "trust_region_min_cos": trust_region_min_cos is not None,
+            "z_acceptance": z_acceptance is not None,
+            "residual_fit_step": residual_fit_step,
+        }
+        if adapt != "z" and any(on_z.values()):
+            names = ", ".join(name for name, on in on_z.items() if on)
+            raise ValueError(f"{names}: only with adapt='z' (a remedy that acts on the latent z), got adapt={adapt!r}")
+        if not residual_critic and (z_acceptance == "base" or residual_fit_step):
+            name = "z_acceptance='base'" if z_acceptance == "base" else "residual_fit_step"
+            raise ValueError(f"{name} needs the frozen base critic and its residual: residual_critic=True")
+        if trust_region_min_cos is not None and z_init != "zero_shot":
+            raise ValueError(
+                f"trust_region_min_cos keeps z near z_r: it needs z_init='zero_shot', got z_init={z_init!r} "
+                "(a random start lies outside the trust region)"
+            )
 
     def _init_policy(self, bfm: BaseBFM, z_r: th.Tensor, w_r: th.Tensor, z_init: th.Tensor) -> None:
         self.policy.set_bfm(bfm)
