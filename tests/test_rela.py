@@ -224,8 +224,9 @@ def test_critic_warmup_trains_the_critic_before_any_z_step(bfm):
     np.testing.assert_array_equal(model.z, model.z_r)  # z untouched during the critic warm-up
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, model.critic.parameters(), strict=True))
     assert any(not torch.equal(a, b) for a, b in zip(target_before, model.critic_target.parameters(), strict=True))
-    model.learn(3, reset_num_timesteps=False)
-    assert not np.array_equal(model.z, model.z_r)  # z steps start right after
+    assert model._n_updates == 60
+    model.learn(1, reset_num_timesteps=False)
+    assert not np.array_equal(model.z, model.z_r)  # the first z step is update 61
     with pytest.raises(ValueError, match="critic_warmup_steps"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, critic_warmup_steps=-1)
 
