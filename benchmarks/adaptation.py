@@ -23,12 +23,16 @@ rl-zoo3's flag of that name.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import importlib
 import math
+import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -244,15 +248,31 @@ def latent_key(spec: RunSpec) -> str:
     return f"{spec.name}|{spec.task}|{spec.seed}"
 
 
+@contextlib.contextmanager
+def locked(csv_path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the grid folder (``<csv>.lock``), so that two commands writing the
+    same ``--out`` append whole rows and never lose each other's latents."""
+    with csv_path.with_suffix(".lock").open("a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def save_result(csv_path: Path, spec: RunSpec, result: tuple[list[dict[str, Any]], np.ndarray | None]) -> None:
-    """Append a finished run's rows to the CSV and its final latent to ``latents.npz``."""
+    """Append a finished run's rows to the CSV, then its final latent to ``latents.npz`` (rewritten
+    through a temporary file, so that a reader never sees half of it), under the folder's lock."""
     rows, latent = result
-    if latent is not None:
-        store = csv_path.with_name("latents.npz")
-        latents = dict(np.load(store)) if store.exists() else {}
-        latents[latent_key(spec)] = latent
-        np.savez(store, **latents)
-    append_rows(csv_path, rows)
+    with locked(csv_path):
+        append_rows(csv_path, rows)
+        if latent is not None:
+            store = csv_path.with_name("latents.npz")
+            latents = dict(np.load(store)) if store.exists() else {}
+            latents[latent_key(spec)] = latent
+            partial = store.with_name(f".{store.name}.partial.npz")
+            np.savez(partial, **latents)
+            os.replace(partial, store)
 
 
 def append_rows(csv_path: Path, rows: list[dict[str, Any]]) -> None:
@@ -272,7 +292,8 @@ def run_grid(
     ``gym_packages`` first."""
     from tqdm import tqdm
 
-    todo = [s for s in specs if s not in finished_runs(csv_path, specs)]
+    finished = finished_runs(csv_path, specs)
+    todo = [s for s in specs if s not in finished]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {csv_path}; running {len(todo)}")
     if not use_ray:
         for spec in tqdm(todo, desc="adaptation runs"):

@@ -39,6 +39,8 @@ FIELDS = [
     "cos_sim_zr",
     "wall_s",
 ]
+#: Fewer runs than this get the IQM alone in the summary: a bootstrap over one or two runs is no interval.
+MIN_RUNS_FOR_INTERVAL = 3
 
 
 def read_rows(csv_path: Path) -> list[dict[str, Any]]:
@@ -229,7 +231,8 @@ def write_report(csv_path: Path, command: str) -> Path:
         "",
         "Improvement over zero-shot in %, IQM over tasks x seeds with a 95% bootstrap interval over the runs (pooled across "
         "tasks, not stratified) "
-        "(rliable). Runs whose zero-shot return is below 1 have no defined % and are left out of that column. "
+        "(rliable). Runs whose zero-shot return is below 1 in absolute value have no defined % and are left out of that "
+        "column. "
         "A point is labelled with its budget in episodes (1000 env steps; 300 on HumEnv); an algorithm that learns in blocks "
         "(one LoLA update "
         "is its trajectories x lookahead steps) may pass a budget by up to one block (the last one too, unless it is a "
@@ -339,15 +342,17 @@ def summary_lines(rows: list[dict[str, Any]]) -> list[str]:
     ]
     for group in [*groups, None]:
         cell = finals if group is None else [r for r in finals if (domain_of(r["task"]), r["bfm"]) == group]
-        label = f"all ({len({r['task'] for r in finals})} tasks)" if group is None else f"{group[0]} (`{group[1]}`)"
+        label = "all" if group is None else f"{group[0]} (`{group[1]}`)"
         for algo in sorted({r["algo"] for r in cell}):
             runs = [r for r in cell if r["algo"] == algo]
             values = np.array([r["improvement_pct"] for r in runs])
             values = values[np.isfinite(values)]
             text = "n/a"
-            if len(values):
+            if len(values) >= MIN_RUNS_FOR_INTERVAL:
                 iqm, low, high = iqm_interval(values)
                 text = f"{iqm:+.1f} [{low:+.1f}, {high:+.1f}]"
+            elif len(values):
+                text = f"{iqm_interval(values)[0]:+.1f} ({len(values)} run{'s' * (len(values) > 1)}: no interval)"
             lines.append(
                 f"| {label} | {algo} | {'/'.join(str(e) for e in sorted({r['episodes'] for r in runs}))} "
                 f"| {len({r['task'] for r in runs})} | {len(runs)} | {np.mean([r['zero_shot'] for r in runs]):.1f} "
@@ -396,8 +401,12 @@ def write_summary(grids: list[Path], out: Path, command: str) -> Path:
         + " (each grid's `adaptation.md` has its commands, curves and per-task returns).",
         "",
         "Each run's last evaluation (its budget in episodes); returns are means over runs; the improvement over zero-shot "
-        "in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval. Runs whose zero-shot "
-        "return is below 1 have no defined % and are left out of that column.",
+        "in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval (none below "
+        f"{MIN_RUNS_FOR_INTERVAL} runs). Runs whose zero-shot return is below 1 in absolute value have no defined % and "
+        "are left out of that column. A row covers the tasks its algorithm ran (its `tasks` column): a variant run on "
+        "part of a domain is not comparable with a row over all of it. Zero-shot is each run's own evaluation of "
+        "pi_{z_r} before any update (the same env seeds, under its command's matmul precision), so it differs a little "
+        "between algorithms; each % compares a run with its own zero-shot.",
         "",
         f"![improvement by domain]({png.name})",
         "",

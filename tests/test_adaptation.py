@@ -54,7 +54,7 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path, load_benchmark):
         (a, t) for a in ("lola", "rela") for t in ("reach_top_left", "loop")
     }
     lola = [r for r in rows if r["algo"] == "lola" and r["episodes"] == "1"]
-    assert all(int(r["env_steps"]) >= 1000 for r in lola)  # rollouts count as interaction
+    assert len(lola) == 2 and all(int(r["env_steps"]) >= 1000 for r in lola)  # rollouts count as interaction
     for name in ("adaptation.md", "improvement.png", "cos_sim_zr.png", "trajectories_lola.png", "latents.npz"):
         assert (out / name).is_file()
     assert "| lola | 0 |" in (out / "adaptation.md").read_text()
@@ -79,6 +79,35 @@ def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path, load_benchmark):
     load_benchmark("adaptation_report").write_report(out / "runs.csv", "python benchmarks/adaptation.py ...")
     assert (out / "adaptation.earlier.md").read_text() == "edited by hand\n"
     assert "| lola | 0 |" in report.read_text()
+
+
+def test_a_finished_run_is_saved_under_the_folders_lock(tmp_path, load_benchmark):
+    """Two commands may write one ``--out``: a run finishing while another command holds the lock
+    waits for it, then appends its rows and adds its latent to those already stored."""
+    import fcntl
+    import threading
+
+    import numpy as np
+
+    adaptation = load_benchmark("adaptation")
+    csv_path = tmp_path / "runs.csv"
+    spec = adaptation.RunSpec("tiny_fb", "sb3_latent/pointmass_maze-loop-v0", "lola", 0, 1, 1, 1)
+    row = {field: 0 for field in adaptation.FIELDS} | {"algo": "lola", "task": spec.task, "bfm": "tiny_fb"}
+    np.savez(tmp_path / "latents.npz", earlier=np.zeros(2))
+    with (tmp_path / "runs.lock").open("a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        saver = threading.Thread(target=adaptation.save_result, args=(csv_path, spec, ([row], np.ones(2))))
+        saver.start()
+        saver.join(timeout=0.5)
+        assert saver.is_alive() and not csv_path.exists()  # waiting for the lock
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    saver.join(timeout=30)
+    assert not saver.is_alive()
+    with csv_path.open() as f:
+        assert [r["algo"] for r in csv.DictReader(f)] == ["lola"]
+    latents = np.load(tmp_path / "latents.npz")
+    assert sorted(latents) == sorted(["earlier", adaptation.latent_key(spec)])
+    np.testing.assert_array_equal(latents[adaptation.latent_key(spec)], np.ones(2))
 
 
 def test_set_sweeps_the_grid_of_its_axes(load_benchmark):
@@ -166,7 +195,7 @@ def test_variants_on_part_of_the_grid_are_reported_apart(load_benchmark):
 def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path, load_benchmark):
     report = load_benchmark("adaptation_report")
     rows = []
-    # walker: lola gains +10% on both tasks; pointmass: lola +30%, rela -20% (evaluated at 0 and 5 episodes only).
+    # walker: lola gains +10% on both tasks; pointmass: lola +30%, rela -20% (evaluated at 0, half and all of the budget).
     for domain, task, algo, gain, last in [
         ("walker", "walk", "lola", 10.0, 20),
         ("walker", "run", "lola", 10.0, 20),
@@ -207,9 +236,9 @@ def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tm
         if line.startswith("| ") and "IQM" not in line
     }
     assert table[("walker (`walker_fb`)", "lola", "20")][-2].strip() == "+10.0 [+10.0, +10.0]"
-    assert table[("pointmass_maze (`pointmass_maze_fb`)", "rela", "5")][-2].strip() == "-20.0 [-20.0, -20.0]"
+    assert table[("pointmass_maze (`pointmass_maze_fb`)", "rela", "5")][-2].strip() == "-20.0 (2 runs: no interval)"
     # Over all tasks: lola's 6 runs at their final budget (4 at +10, 2 at +30); the IQM trims one run at each end.
-    all_lola = table[("all (3 tasks)", "lola", "20")]
+    all_lola = table[("all", "lola", "20")]
     assert [c.strip() for c in all_lola[:2]] == ["3", "6"] and all_lola[-2].strip().startswith("+15.0 [")
     assert (out.with_suffix(".png")).is_file()
     out.write_text(out.read_text() + "hand-written reading\n")
