@@ -485,7 +485,7 @@ def test_warm_start_noise_is_the_exploration_noise(bfm):
     assert abs(deviation[inside].std() - 0.1) < 0.02 and abs(deviation[inside].mean()) < 0.02
 
 
-def test_nonfinite_step_is_skipped(bfm):
+def test_nonfinite_step_is_skipped(bfm, tmp_path):
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, action_noise=noise(), **FAST)
     model.learn(50)
     z, critic = model.z, [p.clone() for p in model.critic.parameters()]
@@ -499,6 +499,10 @@ def test_nonfinite_step_is_skipped(bfm):
     assert np.isfinite(model.z).all()
     assert model.logger.name_to_value["train/nonfinite_skipped_critic"] == 4
     assert model.logger.name_to_value["train/nonfinite_skipped_actor"] == 0  # no actor step follows a skipped critic step
+    model.save(tmp_path / "rela.zip")  # the counts are saved, as the rejected z steps and dropped transitions are
+    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gym.make(ENV_ID))
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded.logger.name_to_value["train/nonfinite_skipped_critic"] == 4
 
 
 def test_nan_in_rewards_only_skips_the_critic(bfm):

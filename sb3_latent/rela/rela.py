@@ -487,6 +487,3 @@ class ReLA(BFMAdaptationMixin, TD3):
     def w_r(self) -> np.ndarray:
         """The task's reward weights (regression scale), used by the frozen base critic."""
         return self.policy.w_r.cpu().numpy().copy()
-
-    def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["_nonfinite_skips"]
