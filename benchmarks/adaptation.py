@@ -286,19 +286,33 @@ def append_rows(csv_path: Path, rows: list[dict[str, Any]]) -> None:
 
 def run_grid(
     specs: list[RunSpec], csv_path: Path, use_ray: bool = False, address: str | None = None, gym_packages: tuple[str, ...] = ()
-) -> None:
+) -> list[str]:
     """Run the unfinished specs, sequentially or as one Ray task each; rows are written to the
     CSV as each run finishes, so a killed grid only redoes the runs in flight. Each run imports
-    ``gym_packages`` first."""
+    ``gym_packages`` first. A run that raises does not stop the others: it is reported.
+
+    :return: one line per failed run (its spec and error); the next call retries them.
+    """
     from tqdm import tqdm
 
     finished = finished_runs(csv_path, specs)
     todo = [s for s in specs if s not in finished]
     print(f"{len(specs) - len(todo)} of {len(specs)} runs already in {csv_path}; running {len(todo)}")
+    failures = []
+
+    def failed(spec: RunSpec, error: BaseException) -> None:
+        failures.append(f"{spec.name} on {spec.task}, seed {spec.seed}: {type(error).__name__}: {error}")
+        print(f"run failed (the others go on): {failures[-1]}", file=sys.stderr)
+
     if not use_ray:
         for spec in tqdm(todo, desc="adaptation runs"):
-            save_result(csv_path, spec, run_one(spec, gym_packages))
-        return
+            try:
+                result = run_one(spec, gym_packages)
+            except Exception as error:  # reported, and retried by the next call
+                failed(spec, error)
+                continue
+            save_result(csv_path, spec, result)
+        return failures
     import ray
 
     ray.init(address=address, ignore_reinit_error=True, include_dashboard=False)
@@ -308,8 +322,15 @@ def run_grid(
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                save_result(csv_path, pending.pop(ref), ray.get(ref))
+                spec = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError as error:
+                    failed(spec, error.cause if error.cause is not None else error)
+                else:
+                    save_result(csv_path, spec, result)
                 bar.update(1)
+    return failures
 
 
 def build_specs(args: argparse.Namespace) -> list[RunSpec]:
@@ -415,8 +436,13 @@ def main(argv: list[str] | None = None) -> None:
         )
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
-    run_grid(build_specs(args), csv_path, use_ray=args.ray, address=args.address, gym_packages=tuple(args.gym_packages))
-    print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
+    failures = run_grid(
+        build_specs(args), csv_path, use_ray=args.ray, address=args.address, gym_packages=tuple(args.gym_packages)
+    )
+    if csv_path.exists():
+        print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
+    if failures:
+        sys.exit(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):\n" + "\n".join(failures))
 
 
 if __name__ == "__main__":

@@ -168,7 +168,9 @@ def main(argv: list[str] | None = None) -> None:
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
-    run_grid(specs, csv_path)
+    failures = run_grid(specs, csv_path)
+    if failures:
+        sys.exit(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):\n" + "\n".join(failures))
     report = args.out.with_suffix(".md")
     write_report(csv_path, report, "python " + " ".join(sys.argv), args.eval_episodes)
     print(report.read_text())

@@ -110,6 +110,24 @@ def test_a_finished_run_is_saved_under_the_folders_lock(tmp_path, load_benchmark
     np.testing.assert_array_equal(latents[adaptation.latent_key(spec)], np.ones(2))
 
 
+def test_a_failed_run_is_reported_and_the_others_saved(tmp_path, monkeypatch, load_benchmark):
+    adaptation = load_benchmark("adaptation")
+    specs = [
+        adaptation.RunSpec("tiny_fb", f"sb3_latent/pointmass_maze-{t}-v0", "lola", 0, 1, 1, 1) for t in ("loop", "square")
+    ]
+
+    def run_one(spec, gym_packages):
+        if "loop" in spec.task:
+            raise FloatingPointError("the return is NaN")
+        return [{field: 0 for field in adaptation.FIELDS} | {"task": spec.task, "algo": "lola", "bfm": "tiny_fb"}], None
+
+    monkeypatch.setattr(adaptation, "run_one", run_one)
+    failures = adaptation.run_grid(specs, tmp_path / "runs.csv")
+    assert len(failures) == 1 and "loop" in failures[0] and "FloatingPointError: the return is NaN" in failures[0]
+    with (tmp_path / "runs.csv").open() as f:
+        assert [r["task"] for r in csv.DictReader(f)] == [specs[1].task]
+
+
 def test_set_sweeps_the_grid_of_its_axes(load_benchmark):
     adaptation = load_benchmark("adaptation")
     points = adaptation.parse_sweep(["learning_rate=0.05,0.1", "lookahead_horizon=50,250"])
