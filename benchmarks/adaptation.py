@@ -10,7 +10,9 @@ episodes of env interaction (an episode is 1000 env steps, 300 on HumEnv; LoLA's
 every ``eval_every`` episodes evaluate the deterministic policy over ``eval_episodes``
 episodes. Each evaluation is one row of ``<out>/runs.csv`` (return, improvement over zero-shot
 in %, cosine of z to z_r where the algorithm has a latent). Finished runs are skipped when
-the grid restarts. The aggregate (rliable IQM with 95% bootstrap intervals over tasks x
+the grid restarts, and a run that raises is listed at the end without stopping the others.
+Two commands may share one ``--out`` (each finished run is saved under the folder's lock), but
+each runs its own list: give them different runs. The aggregate (rliable IQM with 95% bootstrap intervals over tasks x
 seeds), a markdown table and the plots land next to the CSV (``benchmarks/adaptation_report.py``,
 which also summarises several grids by domain).
 
