@@ -238,12 +238,31 @@ def run_one(spec: RunSpec, gym_packages: tuple[str, ...] = ()) -> tuple[list[dic
 
 
 def finished_runs(csv_path: Path, specs: list[RunSpec]) -> set[RunSpec]:
-    """Specs whose final evaluation row is already in the CSV."""
+    """Specs whose evaluations are all in the CSV already.
+
+    :raise ValueError: if the CSV holds a run of a spec evaluated at other points (another
+        ``--episodes`` or ``--eval-every``): resuming would mix two protocols in one run's curve.
+    """
     if not csv_path.exists():
         return set()
+    points: dict[tuple[str, str, str, int], set[int]] = {}
     with csv_path.open() as f:
-        done = {(r["bfm"], r["task"], r["algo"], int(r["seed"]), int(r["episodes"])) for r in csv.DictReader(f)}
-    return {s for s in specs if (s.bfm, s.task, s.name, s.seed, s.episodes) in done}
+        for r in csv.DictReader(f):
+            points.setdefault((r["bfm"], r["task"], r["algo"], int(r["seed"])), set()).add(int(r["episodes"]))
+    finished = set()
+    for spec in specs:
+        have = points.get((spec.bfm, spec.task, spec.name, spec.seed))
+        if have is None:
+            continue
+        wanted = set(range(0, spec.episodes + 1, spec.eval_every))
+        if have != wanted:
+            raise ValueError(
+                f"{csv_path}: {spec.name} on {spec.task}, seed {spec.seed}, is evaluated there at episodes {sorted(have)}, "
+                f"but this command evaluates it at {sorted(wanted)} (--episodes {spec.episodes} --eval-every "
+                f"{spec.eval_every}): give this command another --out"
+            )
+        finished.add(spec)
+    return finished
 
 
 def latent_key(spec: RunSpec) -> str:

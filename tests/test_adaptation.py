@@ -1,6 +1,7 @@
 """The adaptation protocol benchmark: a tiny grid on local Ray, resumed without redoing runs."""
 
 import csv
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -126,6 +127,22 @@ def test_a_failed_run_is_reported_and_the_others_saved(tmp_path, monkeypatch, lo
     assert len(failures) == 1 and "loop" in failures[0] and "FloatingPointError: the return is NaN" in failures[0]
     with (tmp_path / "runs.csv").open() as f:
         assert [r["task"] for r in csv.DictReader(f)] == [specs[1].task]
+
+
+def test_a_run_in_the_csv_with_other_evaluation_points_is_refused(tmp_path, load_benchmark):
+    """Resuming a folder with another budget or evaluation step would redo or skip a run and mix
+    two protocols in its curve: the command is refused, naming the run and both protocols."""
+    adaptation = load_benchmark("adaptation")
+    spec = adaptation.RunSpec("tiny_fb", "sb3_latent/pointmass_maze-loop-v0", "lola", 0, 4, 2, 1)
+    csv_path = tmp_path / "runs.csv"
+    base = {field: 0 for field in adaptation.FIELDS} | {"bfm": "tiny_fb", "task": spec.task, "algo": "lola"}
+    adaptation.append_rows(csv_path, [base | {"episodes": e} for e in (0, 2, 4)])
+    assert adaptation.finished_runs(csv_path, [spec]) == {spec}
+    other_seed = dataclasses.replace(spec, seed=1)
+    assert adaptation.finished_runs(csv_path, [other_seed]) == set()
+    for episodes, eval_every in ((4, 1), (8, 2)):
+        with pytest.raises(ValueError, match=r"at episodes \[0, 2, 4\].*--episodes " + str(episodes)):
+            adaptation.finished_runs(csv_path, [dataclasses.replace(spec, episodes=episodes, eval_every=eval_every)])
 
 
 def test_set_sweeps_the_grid_of_its_axes(load_benchmark):
