@@ -271,8 +271,8 @@ def latent_key(spec: RunSpec) -> str:
 
 @contextlib.contextmanager
 def locked(csv_path: Path) -> Iterator[None]:
-    """Hold an exclusive lock on the grid folder (``<csv>.lock``), so that two commands writing the
-    same ``--out`` append whole rows and never lose each other's latents."""
+    """Hold an exclusive lock on the grid folder (``runs.lock`` beside ``runs.csv``), so that two
+    commands writing the same ``--out`` append whole rows and never lose each other's latents."""
     with csv_path.with_suffix(".lock").open("a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
@@ -282,11 +282,11 @@ def locked(csv_path: Path) -> Iterator[None]:
 
 
 def save_result(csv_path: Path, spec: RunSpec, result: tuple[list[dict[str, Any]], np.ndarray | None]) -> None:
-    """Append a finished run's rows to the CSV, then its final latent to ``latents.npz`` (rewritten
-    through a temporary file, so that a reader never sees half of it), under the folder's lock."""
+    """Add a finished run's final latent to ``latents.npz`` (rewritten through a temporary file, so
+    that a reader never sees half of it), then append its rows to the CSV (which mark the run as
+    finished), under the folder's lock."""
     rows, latent = result
     with locked(csv_path):
-        append_rows(csv_path, rows)
         if latent is not None:
             store = csv_path.with_name("latents.npz")
             latents = dict(np.load(store)) if store.exists() else {}
@@ -294,6 +294,7 @@ def save_result(csv_path: Path, spec: RunSpec, result: tuple[list[dict[str, Any]
             partial = store.with_name(f".{store.name}.partial.npz")
             np.savez(partial, **latents)
             os.replace(partial, store)
+        append_rows(csv_path, rows)
 
 
 def append_rows(csv_path: Path, rows: list[dict[str, Any]]) -> None:
@@ -346,8 +347,8 @@ def run_grid(
                 spec = pending.pop(ref)
                 try:
                     result = ray.get(ref)
-                except ray.exceptions.RayTaskError as error:
-                    failed(spec, error.cause if error.cause is not None else error)
+                except ray.exceptions.RayError as error:  # the run raised, or its worker died
+                    failed(spec, getattr(error, "cause", None) or error)
                 else:
                     save_result(csv_path, spec, result)
                 bar.update(1)
@@ -463,7 +464,9 @@ def main(argv: list[str] | None = None) -> None:
     if csv_path.exists():
         print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
     if failures:
-        sys.exit(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):\n" + "\n".join(failures))
+        print(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):", file=sys.stderr)
+        print("\n".join(failures), file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -400,13 +400,14 @@ def write_summary(grids: list[Path], out: Path, command: str) -> Path:
         + ", ".join(f"`{grid}`" for grid in grids)
         + " (each grid's `adaptation.md` has its commands, curves and per-task returns).",
         "",
-        "Each run's last evaluation (its budget in episodes); returns are means over runs; the improvement over zero-shot "
-        "in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval (none below "
-        f"{MIN_RUNS_FOR_INTERVAL} runs). Runs whose zero-shot return is below 1 in absolute value have no defined % and "
-        "are left out of that column. A row covers the tasks its algorithm ran (its `tasks` column): a variant run on "
-        "part of a domain is not comparable with a row over all of it. Zero-shot is each run's own evaluation of "
-        "pi_{z_r} before any update (the same env seeds, under its command's matmul precision), so it differs a little "
-        "between algorithms; each % compares a run with its own zero-shot.",
+        "Each run's last evaluation (its budget in episodes); returns are means over runs; the improvement over "
+        "zero-shot in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval (none "
+        f"below {MIN_RUNS_FOR_INTERVAL} runs with a defined %). Runs whose zero-shot return is below 1 in absolute "
+        "value have no defined % and are left out of that column. A row covers the tasks its algorithm ran (its "
+        "`tasks` column): a variant run on part of a domain is not comparable with a row over all of it. Zero-shot is "
+        "each run's own evaluation of its initial policy (pi_{z_r}) before any update (the same env seeds, under its "
+        "command's matmul precision), so it differs a little between algorithms; each % compares a run with its own "
+        "zero-shot.",
         "",
         f"![improvement by domain]({png.name})",
         "",

@@ -169,11 +169,14 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "runs.csv"
     failures = run_grid(specs, csv_path)
+    if csv_path.exists():
+        report = args.out.with_suffix(".md")
+        write_report(csv_path, report, "python " + " ".join(sys.argv), args.eval_episodes)
+        print(report.read_text())
     if failures:
-        sys.exit(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):\n" + "\n".join(failures))
-    report = args.out.with_suffix(".md")
-    write_report(csv_path, report, "python " + " ".join(sys.argv), args.eval_episodes)
-    print(report.read_text())
+        print(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):", file=sys.stderr)
+        print("\n".join(failures), file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

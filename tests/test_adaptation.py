@@ -109,24 +109,28 @@ def test_a_finished_run_is_saved_under_the_folders_lock(tmp_path, load_benchmark
     latents = np.load(tmp_path / "latents.npz")
     assert sorted(latents) == sorted(["earlier", adaptation.latent_key(spec)])
     np.testing.assert_array_equal(latents[adaptation.latent_key(spec)], np.ones(2))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latents.npz", "runs.csv", "runs.lock"]  # no temporary left
 
 
-def test_a_failed_run_is_reported_and_the_others_saved(tmp_path, monkeypatch, load_benchmark):
+def test_a_failed_run_is_reported_and_the_others_saved(bfm_path, tmp_path, monkeypatch, capsys, load_benchmark):
     adaptation = load_benchmark("adaptation")
-    specs = [
-        adaptation.RunSpec("tiny_fb", f"sb3_latent/pointmass_maze-{t}-v0", "lola", 0, 1, 1, 1) for t in ("loop", "square")
-    ]
 
     def run_one(spec, gym_packages):
         if "loop" in spec.task:
             raise FloatingPointError("the return is NaN")
-        return [{field: 0 for field in adaptation.FIELDS} | {"task": spec.task, "algo": "lola", "bfm": "tiny_fb"}], None
+        row = {field: 0 for field in adaptation.FIELDS} | {"task": spec.task, "algo": spec.name, "bfm": spec.bfm}
+        return [row | {"episodes": e, "return_mean": 10.0 + e, "zero_shot": 10.0} for e in (0, 1)], None
 
     monkeypatch.setattr(adaptation, "run_one", run_one)
-    failures = adaptation.run_grid(specs, tmp_path / "runs.csv")
-    assert len(failures) == 1 and "loop" in failures[0] and "FloatingPointError: the return is NaN" in failures[0]
+    flags = ["--bfm", str(bfm_path), "--algos", "td3_init", "--tasks", "loop,square", "--seeds", "1", "--episodes", "1"]
+    with pytest.raises(SystemExit) as exit_:
+        adaptation.main([*flags, "--eval-every", "1", "--out", str(tmp_path)])
+    assert exit_.value.code == 1
+    failures = capsys.readouterr().err.split("the same command retries them):")[-1]
+    assert "td3_init on sb3_latent/pointmass_maze-loop-v0, seed 0: FloatingPointError: the return is NaN" in failures
     with (tmp_path / "runs.csv").open() as f:
-        assert [r["task"] for r in csv.DictReader(f)] == [specs[1].task]
+        assert {r["task"] for r in csv.DictReader(f)} == {"sb3_latent/pointmass_maze-square-v0"}
+    assert (tmp_path / "adaptation.md").is_file()  # the report of the runs that finished
 
 
 def test_a_run_in_the_csv_with_other_evaluation_points_is_refused(tmp_path, load_benchmark):

@@ -300,7 +300,8 @@ class ReLA(BFMAdaptationMixin, TD3):
         z_init: str,
     ) -> None:
         """Raise a ``ValueError`` naming the early-drop remedy whose value, or whose pairing with
-        ``adapt``, ``residual_critic`` or ``z_init``, cannot work (types are checked before)."""
+        ``adapt``, ``residual_critic`` or ``z_init``, cannot work (the remedies' types are checked
+        before; ``adapt`` and ``z_init`` themselves after)."""
         if critic_warmup_steps < 0:
             raise ValueError(f"critic_warmup_steps={critic_warmup_steps}: expected >= 0")
         if trust_region_min_cos is not None and not -1.0 <= trust_region_min_cos <= 1.0:
@@ -322,7 +323,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         if not residual_critic and (z_acceptance == "base" or residual_fit_step):
             name = "z_acceptance='base'" if z_acceptance == "base" else "residual_fit_step"
             raise ValueError(f"{name} needs the frozen base critic and its residual: residual_critic=True")
-        if trust_region_min_cos is not None and z_init != "zero_shot":
+        if trust_region_min_cos is not None and z_init == "random":
             raise ValueError(
                 f"trust_region_min_cos keeps z near z_r: it needs z_init='zero_shot', got z_init={z_init!r} "
                 "(a random start lies outside the trust region)"
