@@ -12,9 +12,9 @@ episodes. Each evaluation is one row of ``<out>/runs.csv`` (return, improvement 
 in %, cosine of z to z_r where the algorithm has a latent). Finished runs are skipped when
 the grid restarts, and a run that raises is listed at the end without stopping the others.
 Two commands may share one ``--out`` (each finished run is saved under the folder's lock), but
-each runs its own list: give them different runs. The aggregate (rliable IQM with 95% bootstrap intervals over tasks x
-seeds), a markdown table and the plots land next to the CSV (``benchmarks/adaptation_report.py``,
-which also summarises several grids by domain).
+each runs its own list: give them different runs. The aggregate (rliable IQM with 95% bootstrap
+intervals over tasks x seeds), a markdown table and the plots land next to the CSV
+(``benchmarks/adaptation_report.py``, which also summarises several grids by domain).
 
 Algorithms are built from ``zoo_hyperparams/<algo>.yml`` (the env's entry, else
 ``default``), the same files as ``python -m sb3_latent.train``. ``--gym-packages`` names modules that
@@ -289,7 +289,10 @@ def save_result(csv_path: Path, spec: RunSpec, result: tuple[list[dict[str, Any]
     with locked(csv_path):
         if latent is not None:
             store = csv_path.with_name("latents.npz")
-            latents = dict(np.load(store)) if store.exists() else {}
+            latents = {}
+            if store.exists():
+                with np.load(store) as stored:  # closed before the file is replaced
+                    latents = dict(stored)
             latents[latent_key(spec)] = latent
             partial = store.with_name(f".{store.name}.partial.npz")
             np.savez(partial, **latents)
@@ -463,6 +466,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     if csv_path.exists():
         print(f"wrote {write_report(csv_path, 'python ' + ' '.join(sys.argv))}")
+    exit_if_failed(failures)
+
+
+def exit_if_failed(failures: list[str]) -> None:
+    """List :func:`run_grid`'s failed runs on stderr and exit with status 1, if there are any."""
     if failures:
         print(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):", file=sys.stderr)
         print("\n".join(failures), file=sys.stderr)

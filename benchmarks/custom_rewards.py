@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from adaptation import RunSpec, run_grid
+from adaptation import RunSpec, exit_if_failed, run_grid
 from adaptation_report import read_rows
 from dm_control.utils.rewards import tolerance
 
@@ -173,10 +173,7 @@ def main(argv: list[str] | None = None) -> None:
         report = args.out.with_suffix(".md")
         write_report(csv_path, report, "python " + " ".join(sys.argv), args.eval_episodes)
         print(report.read_text())
-    if failures:
-        print(f"{len(failures)} run(s) failed (the rest are saved; the same command retries them):", file=sys.stderr)
-        print("\n".join(failures), file=sys.stderr)
-        sys.exit(1)
+    exit_if_failed(failures)
 
 
 if __name__ == "__main__":

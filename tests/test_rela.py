@@ -441,7 +441,7 @@ def test_early_drop_remedies_are_saved_and_loaded(bfm, tmp_path):
 
 def test_loaded_remedies_keep_acting(bfm, tmp_path):
     """After loading, the acceptance test goes on rejecting (its count carries on) and the trust
-    region holds z on its cap (at this step size z leaves it without one: cos 0.72 after 80 steps)."""
+    region holds z on its cap, which z leaves at this step size without one."""
 
     def saved_and_loaded(**remedies) -> tuple[ReLA, ReLA]:
         model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, learning_rate=0.5, action_noise=noise(), **remedies, **FAST)
@@ -455,11 +455,14 @@ def test_loaded_remedies_keep_acting(bfm, tmp_path):
     assert loaded.z_rejections > model.z_rejections
     assert loaded.logger.name_to_value["train/z_rejected"] == loaded.z_rejections
 
-    model, loaded = saved_and_loaded(trust_region_min_cos=0.9)
-    loaded.learn(40, reset_num_timesteps=False)
-    z, z_r = loaded.z, loaded.z_r
-    assert not np.allclose(z, model.z)
-    assert np.dot(z, z_r) / (np.linalg.norm(z) * np.linalg.norm(z_r)) >= 0.9 - 1e-5
+    def cos_to_z_r(model: ReLA) -> float:
+        return float(np.dot(model.z, model.z_r) / (np.linalg.norm(model.z) * np.linalg.norm(model.z_r)))
+
+    for trust_region in (None, 0.9):
+        model, loaded = saved_and_loaded(trust_region_min_cos=trust_region)
+        loaded.learn(40, reset_num_timesteps=False)
+        assert not np.allclose(loaded.z, model.z)
+        assert (cos_to_z_r(loaded) >= 0.9 - 1e-5) == (trust_region is not None)
 
 
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):
