@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_fingerprint, task_reward_weights
@@ -17,7 +18,7 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
 from sb3_latent.rela import rela as rela_module
-from sb3_latent.rela.rela import residual_fit, z_step_accepted
+from sb3_latent.rela.rela import residual_fit, return_gate_accepts, z_step_accepted
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -463,6 +464,108 @@ def test_loaded_remedies_keep_acting(bfm, tmp_path):
         loaded.learn(40, reset_num_timesteps=False)
         assert not np.allclose(loaded.z, model.z)
         assert (cos_to_z_r(loaded) >= 0.9 - 1e-5) == (trust_region is not None)
+
+
+def test_return_gate_accepts_a_return_at_least_the_reference():
+    assert return_gate_accepts(10.0, 10.0) and return_gate_accepts(10.5, 10.0)
+    assert not return_gate_accepts(9.9, 10.0)
+    assert not return_gate_accepts(math.nan, 10.0) and not return_gate_accepts(math.inf, -math.inf)
+
+
+class XReward(gym.Wrapper):
+    """A dense reward (the x position) on the maze, so that the latents' returns differ."""
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, float(obs[0]), terminated, truncated, info
+
+
+class GateRecorder(BaseCallback):
+    """At every step: the latent that acted, the deployed and the trained latents, the reward and the episode's end."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, bool]] = []
+
+    def _on_step(self) -> bool:
+        policy = self.model.policy
+        self.steps.append(
+            (
+                policy.z_behaviour.clone(),
+                policy.z_deployed.clone(),
+                policy.actor.z.detach().clone(),
+                float(self.locals["rewards"][0]),
+                bool(self.locals["dones"][0]),
+            )
+        )
+        return True
+
+
+def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm):
+    """Each training episode is played by one candidate (the trained z at its start, while the
+    trained z moves), and the deployed latent -- what predict(deterministic=True) and model.z
+    give -- follows the gate's rule, replayed here from the recorded returns."""
+    env = XReward(gym.make(ENV_ID, max_episode_steps=20))
+    model = ReLA("BFMPolicy", env, bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
+    recorder = GateRecorder()
+    model.learn(400, callback=recorder)
+
+    deployed, reference, count, deployments, rejections = torch.as_tensor(model.z_r), None, 0, 0, 0
+    episode: list = []
+    for step in recorder.steps:
+        episode.append(step)
+        assert torch.equal(step[1], deployed)  # the deployed latent changes only at an episode's end
+        if not step[4]:
+            continue
+        behaviour = episode[0][0]
+        assert all(torch.equal(s[0], behaviour) for s in episode)  # one candidate per episode...
+        episode_return = sum(s[3] for s in episode)
+        if torch.equal(behaviour, deployed):
+            count += 1
+            reference = episode_return if count == 1 else reference + (episode_return - reference) / count
+        elif episode_return >= reference:
+            deployed, reference, count, deployments = behaviour, episode_return, 1, deployments + 1
+        else:
+            rejections += 1
+        episode = []
+    assert not torch.equal(recorder.steps[0][2], recorder.steps[19][2])  # ...while the trained z moved within it
+    assert deployments > 0 and rejections > 0
+    assert model.gate_deployments == deployments and model.gate_reference == pytest.approx(reference)
+    np.testing.assert_array_equal(model.z, deployed.numpy())
+    assert not np.allclose(model.z, model.policy.actor.z.detach().numpy())
+    obs = np.stack([model.observation_space.sample() for _ in range(8)])
+    with torch.no_grad():
+        expected = bfm.act(torch.as_tensor(obs), deployed, deterministic=True).numpy()
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], np.clip(expected, -1, 1), atol=1e-6)
+    assert model.logger.name_to_value["adaptation/gate_deployments"] == deployments
+
+
+def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
+    env = XReward(gym.make(ENV_ID, max_episode_steps=20))
+    model = ReLA("BFMPolicy", env, bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
+    model.learn(200)
+    model.save(tmp_path / "rela.zip")
+    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=XReward(gym.make(ENV_ID, max_episode_steps=20)))
+    for key in ("return_gate", "gate_reference", "gate_reference_episodes", "gate_deployments"):
+        assert getattr(loaded, key) == getattr(model, key), key
+    for key in ("z_deployed", "z_behaviour"):
+        assert torch.equal(getattr(loaded.policy, key), getattr(model.policy, key)), key
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.gate_reference != model.gate_reference or loaded.gate_reference_episodes > model.gate_reference_episodes
+
+
+def test_return_gate_bad_arguments(bfm):
+    with pytest.raises(ValueError, match="return_gate.*adapt='z'"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, adapt="actor")
+    with pytest.raises(ValueError, match="return_gate"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, policy_kwargs={"return_gate": True})
+    with pytest.raises(TypeError, match="return_gate"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate="yes")
+    from stable_baselines3.common.env_util import make_vec_env
+
+    model = ReLA("BFMPolicy", make_vec_env(ENV_ID, n_envs=2, seed=0), bfm=bfm, return_gate=True, **FAST)
+    with pytest.raises(ValueError, match="return_gate.*one env, got 2"):
+        model.learn(10)
 
 
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):

@@ -57,8 +57,10 @@ class LatentActor(BasePolicy):
     def set_bfm(self, bfm: BaseBFM) -> None:
         attach_bfm(self, bfm)
 
-    def forward(self, obs: th.Tensor) -> th.Tensor:
-        return attached_bfm(self).act(obs.float(), self.z, deterministic=True)
+    def forward(self, obs: th.Tensor, z: th.Tensor | None = None) -> th.Tensor:
+        """pi_z(obs) at the trained latent ``self.z``, or at ``z`` if given (ReLA's ``return_gate``
+        acts with other latents)."""
+        return attached_bfm(self).act(obs.float(), self.z if z is None else z, deterministic=True)
 
     def forward_from_observation_part(self, observation_part: th.Tensor) -> th.Tensor:
         """``forward(obs)`` from the stored :func:`~sb3_latent.rela.state_parts.actor_observation_part` of ``obs``."""
@@ -98,6 +100,10 @@ class ResidualLatentPolicy(BasePolicy):
         ``"actor"``: train all weights of a copy of the BFM actor (ReLA-a).
     :param residual_critic: frozen psi^T w_r plus a residual MLP (True) or a critic from
         scratch (False, no-R).
+    :param return_gate: ReLA's ``return_gate``: two more latents, ``z_deployed`` (the one
+        :meth:`predict` acts with when ``deterministic=True``) and ``z_behaviour`` (the one it acts
+        with otherwise, i.e. while SB3 collects), which ReLA sets; without it both are the trained z.
+        Only with ``adapt="z"``.
     :param critic_arch: hidden layers of each critic MLP; default 2x64 for the residual
         critic, 2x1024 for one from scratch.
     :param n_critics: number of critic heads (TD3: 2).
@@ -123,6 +129,7 @@ class ResidualLatentPolicy(BasePolicy):
         actor_arch: dict[str, Any] | None = None,
         adapt: str = "z",
         residual_critic: bool = True,
+        return_gate: bool = False,
         critic_arch: list[int] | None = None,
         n_critics: int = 2,
         activation_fn: type[nn.Module] = nn.ReLU,
@@ -132,6 +139,8 @@ class ResidualLatentPolicy(BasePolicy):
     ) -> None:
         if adapt not in ADAPT_MODES:
             raise ValueError(f"adapt={adapt!r}: expected one of {ADAPT_MODES}")
+        if return_gate and adapt != "z":
+            raise ValueError(f"return_gate acts with latents: only with adapt='z', got adapt={adapt!r}")
         super().__init__(
             observation_space,
             action_space,
@@ -149,6 +158,10 @@ class ResidualLatentPolicy(BasePolicy):
         self.activation_fn = activation_fn
         self.register_buffer("z_r", th.zeros(z_dim))
         self.register_buffer("w_r", th.zeros(z_dim))
+        self.return_gate = return_gate
+        if return_gate:
+            self.register_buffer("z_deployed", th.zeros(z_dim))
+            self.register_buffer("z_behaviour", th.zeros(z_dim))
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -202,6 +215,7 @@ class ResidualLatentPolicy(BasePolicy):
             actor_arch=self.actor_arch,
             adapt=self.adapt,
             residual_critic=self.residual_critic,
+            return_gate=self.return_gate,
             critic_arch=self.critic_arch,
             n_critics=self.n_critics,
             activation_fn=self.activation_fn,
@@ -234,6 +248,9 @@ class ResidualLatentPolicy(BasePolicy):
         if isinstance(self.actor, LatentActor):
             with th.no_grad():
                 self.actor.z.copy_(z_init)
+                if self.return_gate:
+                    self.z_deployed.copy_(z_init)
+                    self.z_behaviour.copy_(z_init)
         else:
             self.actor.copy_from(self.bfm, z_init)
 
@@ -371,6 +388,8 @@ class ResidualLatentPolicy(BasePolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         # pi_z is deterministic; exploration noise is added in action space by the algorithm.
+        if self.return_gate:
+            return self.actor(observation, self.z_deployed if deterministic else self.z_behaviour)
         return self.actor(observation)
 
     def set_training_mode(self, mode: bool) -> None:

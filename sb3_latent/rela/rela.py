@@ -28,9 +28,10 @@ import numpy as np
 import torch as th
 from stable_baselines3 import TD3
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
@@ -60,6 +61,23 @@ def z_step_accepted(value_before: float, value_after: float, tol: float) -> bool
     :return: whether z' is kept.
     """
     return math.isfinite(value_after) and value_after >= value_before - tol
+
+
+def return_gate_accepts(candidate_return: float, reference_return: float) -> bool:
+    """The test of ReLA's ``return_gate`` at the end of a training episode: the latent z_c that
+    played it becomes the deployed latent iff
+
+        R(z_c) >= R_ref,
+
+    with R(z_c) the episode's undiscounted return and R_ref the reference of the deployed latent
+    (the mean return of the training episodes it played, or the return of the episode that
+    accepted it). A non-finite R(z_c) is rejected.
+
+    :param candidate_return: R(z_c).
+    :param reference_return: R_ref (finite).
+    :return: whether z_c is deployed.
+    """
+    return math.isfinite(candidate_return) and candidate_return >= reference_return
 
 
 def residual_fit(residual: th.Tensor, residual_target: th.Tensor) -> float:
@@ -99,8 +117,8 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``,
-    ``trust_region_min_cos``, ``z_acceptance`` and ``residual_fit_step`` (four remedies for the early drop: see the
-    parameters), ``adapt="actor"`` (ReLA-a: train all weights of a copy of the BFM actor instead of z).
+    ``trust_region_min_cos``, ``z_acceptance``, ``residual_fit_step`` and ``return_gate`` (five remedies for the early
+    drop: see the parameters), ``adapt="actor"`` (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
     ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good
@@ -144,6 +162,17 @@ class ReLA(BFMAdaptationMixin, TD3):
         leaves z where it is; the steps grow as it learns the errors of the frozen base critic.
         Logged as ``train/z_step_scale``. With ``trust_region_min_cos`` too, the scaled step is
         projected onto the cap. Only with ``adapt="z"`` and ``residual_critic=True``.
+    :param return_gate: if True, the latent the model deploys (``predict(..., deterministic=True)``,
+        :attr:`z`, what an evaluation runs) changes only on the evidence of the env's returns (a
+        fifth remedy for the early drop): each training episode is played by the trained z as it
+        was at the episode's start (the candidate z_c, held for the whole episode, plus the
+        exploration noise), and at the episode's end z_c is deployed iff its return passes
+        :func:`return_gate_accepts` against the deployed latent's reference R_ref. R_ref starts
+        as the mean return of the episodes the initial latent plays (the first one, and every one
+        before z first moves, as in the warm start) and becomes R(z_c) when z_c is deployed. The
+        training itself (critic, z steps) is plain ReLA's; the returns of the training episodes are
+        the candidates', which can drop. Logged as ``adaptation/gate_deployments`` and
+        ``adaptation/gate_reference``. Only with ``adapt="z"`` and one env.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -172,8 +201,8 @@ class ReLA(BFMAdaptationMixin, TD3):
     :param adapt: ``"z"`` (ReLA) or ``"actor"`` (ReLA-a).
     :param stats_window_size: episodes averaged in the rollout logs.
     :param tensorboard_log: tensorboard folder.
-    :param policy_kwargs: extra arguments of the policy (e.g. ``critic_arch``; not ``adapt`` nor
-        ``residual_critic``, which are arguments of ReLA itself).
+    :param policy_kwargs: extra arguments of the policy (e.g. ``critic_arch``; not ``adapt``,
+        ``residual_critic`` nor ``return_gate``, which are arguments of ReLA itself).
     :param verbose: verbosity.
     :param seed: seed of all generators (SB3's ``set_random_seed``).
     :param device: torch device.
@@ -195,6 +224,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         z_acceptance: str | None = None,
         z_acceptance_tol: float = 0.0,
         residual_fit_step: bool = False,
+        return_gate: bool = False,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -231,11 +261,12 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "residual_critic": residual_critic,
                 "optimize_memory_usage": optimize_memory_usage,
                 "residual_fit_step": residual_fit_step,
+                "return_gate": return_gate,
             },
             numbers={"z_acceptance_tol": z_acceptance_tol}
             | ({} if trust_region_min_cos is None else {"trust_region_min_cos": trust_region_min_cos}),
         )
-        for key in ("adapt", "residual_critic"):
+        for key in ("adapt", "residual_critic", "return_gate"):
             if key in (policy_kwargs or {}):
                 raise ValueError(
                     f"ReLA: {key} is ReLA's own argument (the checks of the variants need it), not a policy_kwargs key"
@@ -246,6 +277,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             z_acceptance,
             z_acceptance_tol,
             residual_fit_step,
+            return_gate,
             adapt,
             residual_critic,
             z_init,
@@ -258,6 +290,14 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.trust_region_min_cos = trust_region_min_cos
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
         self.residual_fit_step = residual_fit_step
+        self.return_gate = return_gate
+        #: ``return_gate``: the deployed latent's reference return R_ref (None before the first
+        #: episode ends), the episodes averaged into it, the deployments of a candidate so far,
+        #: and the return of the training episode in progress.
+        self.gate_reference: float | None = None
+        self.gate_reference_episodes = 0
+        self.gate_deployments = 0
+        self._gate_episode_return = 0.0
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -281,7 +321,12 @@ class ReLA(BFMAdaptationMixin, TD3):
             target_noise_clip=target_noise_clip,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
-            policy_kwargs={"adapt": adapt, "residual_critic": residual_critic, **(policy_kwargs or {})},
+            policy_kwargs={
+                "adapt": adapt,
+                "residual_critic": residual_critic,
+                "return_gate": return_gate,
+                **(policy_kwargs or {}),
+            },
             verbose=verbose,
             seed=seed,
             device=device,
@@ -295,6 +340,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         z_acceptance: str | None,
         tol: float,
         residual_fit_step: bool,
+        return_gate: bool,
         adapt: str,
         residual_critic: bool,
         z_init: str,
@@ -316,6 +362,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             "trust_region_min_cos": trust_region_min_cos is not None,
             "z_acceptance": z_acceptance is not None,
             "residual_fit_step": residual_fit_step,
+            "return_gate": return_gate,
         }
         if adapt != "z" and any(on_z.values()):
             names = ", ".join(name for name, on in on_z.items() if on)
@@ -440,6 +487,10 @@ class ReLA(BFMAdaptationMixin, TD3):
             if delayed_step:
                 policy.critic_soft_update(self.tau)
 
+        self._record_train(actor_losses, critic_losses, z_step_scales)
+
+    def _record_train(self, actor_losses: list[float], critic_losses: list[float], z_step_scales: list[float]) -> None:
+        """The logger keys of :meth:`train` (its losses, the counters of the skips and of the remedies)."""
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if actor_losses:
             self.logger.record("train/actor_loss", np.mean(actor_losses))
@@ -449,6 +500,10 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.logger.record("train/nonfinite_skipped_actor", self._nonfinite_skips["actor"])
         if self.z_acceptance is not None:
             self.logger.record("train/z_rejected", self.z_rejections)
+        if self.return_gate:
+            self.logger.record("adaptation/gate_deployments", self.gate_deployments)
+            if self.gate_reference is not None:
+                self.logger.record("adaptation/gate_reference", self.gate_reference)
         if z_step_scales:
             self.logger.record("train/z_step_scale", np.mean(z_step_scales))
         self._record_adaptation()
@@ -483,6 +538,67 @@ class ReLA(BFMAdaptationMixin, TD3):
             with th.no_grad():
                 self.actor.z.copy_(z_before)
             self.z_rejections += 1
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        """SB3's, refusing ``return_gate`` on several envs; where SB3 resets the env (these are its
+        conditions), the return of the gated episode in progress starts over with it."""
+        if self.return_gate and self.n_envs != 1:
+            raise ValueError(f"return_gate judges one training episode at a time: it needs one env, got {self.n_envs}")
+        if reset_num_timesteps or self._last_obs is None:
+            self._gate_episode_return = 0.0
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """The mixin's, then with ``return_gate`` the env's reward (before any VecNormalize) is
+        added to the episode's return, and an episode's end runs the gate (:meth:`_end_gated_episode`)."""
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if not self.return_gate:
+            return
+        raw = reward if self._vec_normalize_env is None else self._vec_normalize_env.get_original_reward()
+        self._gate_episode_return += float(np.asarray(raw).reshape(-1)[0])
+        if dones[0]:
+            self._end_gated_episode(self._gate_episode_return)
+            self._gate_episode_return = 0.0
+
+    def _end_gated_episode(self, episode_return: float) -> None:
+        """``return_gate`` at the end of a training episode of return ``episode_return``: if the
+        deployed latent played it, its reference R_ref becomes the mean of its episodes' returns;
+        otherwise the candidate that played it is deployed iff :func:`return_gate_accepts`. Then
+        the next episode's candidate is the trained z as it is now.
+        """
+        policy = self.policy
+        with th.no_grad():
+            if th.equal(policy.z_behaviour, policy.z_deployed):
+                if math.isfinite(episode_return):
+                    self.gate_reference_episodes += 1
+                    reference = self.gate_reference or 0.0
+                    self.gate_reference = reference + (episode_return - reference) / self.gate_reference_episodes
+            elif self.gate_reference is not None and return_gate_accepts(episode_return, self.gate_reference):
+                policy.z_deployed.copy_(policy.z_behaviour)
+                self.gate_reference, self.gate_reference_episodes = episode_return, 1
+                self.gate_deployments += 1
+            policy.z_behaviour.copy_(self.actor.z)
+
+    @property
+    def z(self) -> np.ndarray:
+        """The latent the model deploys: the trained z, or with ``return_gate`` the deployed latent."""
+        latent = self.policy.z_deployed if self.return_gate else self.actor.z
+        return latent.detach().cpu().numpy().copy()
 
     @property
     def w_r(self) -> np.ndarray:
