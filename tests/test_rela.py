@@ -473,85 +473,132 @@ def test_return_gate_accepts_a_return_at_least_the_reference():
 
 
 class XReward(gym.Wrapper):
-    """A dense reward (the x position) on the maze, so that the latents' returns differ."""
+    """A dense reward (the x position) on the maze, so that the latents' returns differ; NaN at
+    the steps of the first episode listed in ``nan_steps``."""
+
+    def __init__(self, env: gym.Env, nan_steps: tuple[int, ...] = ()) -> None:
+        super().__init__(env)
+        self.nan_steps, self.steps = nan_steps, 0
 
     def step(self, action):
         obs, _, terminated, truncated, info = self.env.step(action)
-        return obs, float(obs[0]), terminated, truncated, info
+        self.steps += 1
+        return obs, math.nan if self.steps in self.nan_steps else float(obs[0]), terminated, truncated, info
+
+
+def gated_env(nan_steps: tuple[int, ...] = ()) -> gym.Env:
+    return XReward(gym.make(ENV_ID, max_episode_steps=20), nan_steps)
 
 
 class GateRecorder(BaseCallback):
-    """At every step: the latent that acted, the deployed and the trained latents, the reward and the episode's end."""
+    """At every step: the observation acted on and the action, the latent that acted, the deployed and the trained
+    latents, the reward and the episode's end."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.steps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, bool]] = []
+        self.steps: list[dict] = []
 
     def _on_step(self) -> bool:
         policy = self.model.policy
         self.steps.append(
-            (
-                policy.z_behaviour.clone(),
-                policy.z_deployed.clone(),
-                policy.actor.z.detach().clone(),
-                float(self.locals["rewards"][0]),
-                bool(self.locals["dones"][0]),
+            dict(
+                obs=self.model._last_obs.copy(),
+                action=self.locals["actions"].copy(),
+                behaviour=policy.z_behaviour.clone(),
+                deployed=policy.z_deployed.clone(),
+                trained=policy.actor.z.detach().clone(),
+                reward=float(self.locals["rewards"][0]),
+                done=bool(self.locals["dones"][0]),
             )
         )
         return True
 
 
-def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm):
-    """Each training episode is played by one candidate (the trained z at its start, while the
-    trained z moves), and the deployed latent -- what predict(deterministic=True) and model.z
-    give -- follows the gate's rule, replayed here from the recorded returns."""
-    env = XReward(gym.make(ENV_ID, max_episode_steps=20))
-    model = ReLA("BFMPolicy", env, bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
-    recorder = GateRecorder()
-    model.learn(400, callback=recorder)
-
-    deployed, reference, count, deployments, rejections = torch.as_tensor(model.z_r), None, 0, 0, 0
-    episode: list = []
-    for step in recorder.steps:
+def replay_gate(steps: list[dict], deployed: torch.Tensor, reference: float | None, count: int) -> dict:
+    """The gate's rule, replayed from recorded steps: each episode is played by one latent, the trained z at the
+    previous episode's end (once the deployed one has a finite reference); the deployed one is averaged into its
+    reference, a candidate is deployed iff its return reaches the reference."""
+    deployments = rejections = 0
+    episode: list[dict] = []
+    expected_behaviour = steps[0]["behaviour"]
+    for step in steps:
         episode.append(step)
-        assert torch.equal(step[1], deployed)  # the deployed latent changes only at an episode's end
-        if not step[4]:
+        assert torch.equal(step["deployed"], deployed)  # the deployed latent changes only at an episode's end
+        assert torch.equal(step["behaviour"], expected_behaviour)  # one candidate per episode
+        if not step["done"]:
             continue
-        behaviour = episode[0][0]
-        assert all(torch.equal(s[0], behaviour) for s in episode)  # one candidate per episode...
-        episode_return = sum(s[3] for s in episode)
-        if torch.equal(behaviour, deployed):
-            count += 1
-            reference = episode_return if count == 1 else reference + (episode_return - reference) / count
+        episode_return = sum(s["reward"] for s in episode)
+        if torch.allclose(expected_behaviour, deployed, rtol=0, atol=1e-6):
+            if math.isfinite(episode_return):
+                count += 1
+                reference = episode_return if count == 1 else reference + (episode_return - reference) / count
         elif episode_return >= reference:
-            deployed, reference, count, deployments = behaviour, episode_return, 1, deployments + 1
+            deployed, reference, count, deployments = expected_behaviour, episode_return, 1, deployments + 1
         else:
             rejections += 1
+        if reference is not None:
+            expected_behaviour = step["trained"]
         episode = []
-    assert not torch.equal(recorder.steps[0][2], recorder.steps[19][2])  # ...while the trained z moved within it
-    assert deployments > 0 and rejections > 0
-    assert model.gate_deployments == deployments and model.gate_reference == pytest.approx(reference)
-    np.testing.assert_array_equal(model.z, deployed.numpy())
+    return dict(deployed=deployed, reference=reference, count=count, deployments=deployments, rejections=rejections)
+
+
+def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm):
+    """Each training episode is played by one candidate (the trained z at the previous episode's end, while the
+    trained z moves), and the deployed latent -- what predict(deterministic=True) and model.z give -- follows the
+    gate's rule, replayed here from the recorded returns; the warm start's episodes (z_r) average into z_r's reference."""
+    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, return_gate=True, warm_start_steps=40, **FAST)
+    recorder = GateRecorder()
+    model.learn(400, callback=recorder)
+    steps = recorder.steps
+
+    with torch.no_grad():  # the actions came from the latent recorded as the one acting (no exploration noise here)
+        for step in steps[::7]:
+            acted = bfm.act(torch.as_tensor(step["obs"]), step["behaviour"], deterministic=True).numpy()
+            np.testing.assert_allclose(step["action"], np.clip(acted, -1, 1), atol=1e-5)
+    assert not torch.equal(steps[40]["trained"], steps[59]["trained"])  # the trained z moves within an episode
+    replay = replay_gate(steps, torch.as_tensor(model.z_r), None, 0)
+    assert replay["deployments"] > 0 and replay["rejections"] > 0
+    assert model.gate_reference_episodes >= 1 and model.gate_deployments == replay["deployments"]
+    assert model.gate_reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
+    np.testing.assert_array_equal(model.z, replay["deployed"].numpy())
     assert not np.allclose(model.z, model.policy.actor.z.detach().numpy())
     obs = np.stack([model.observation_space.sample() for _ in range(8)])
     with torch.no_grad():
-        expected = bfm.act(torch.as_tensor(obs), deployed, deterministic=True).numpy()
+        expected = bfm.act(torch.as_tensor(obs), replay["deployed"], deterministic=True).numpy()
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], np.clip(expected, -1, 1), atol=1e-6)
-    assert model.logger.name_to_value["adaptation/gate_deployments"] == deployments
+    assert model.logger.name_to_value["adaptation/gate_deployments"] == replay["deployments"]
+
+
+def test_return_gate_waits_for_a_finite_reference(bfm):
+    """A NaN reward in the first episode gives z_r no reference: z_r plays again (no candidate could be judged)."""
+    model = ReLA("BFMPolicy", gated_env(nan_steps=(5,)), bfm=bfm, learning_rate=0.05, return_gate=True, **FAST)
+    recorder = GateRecorder()
+    with pytest.warns(UserWarning, match="non-finite"):
+        model.learn(200, callback=recorder)
+    assert torch.equal(recorder.steps[25]["behaviour"], torch.as_tensor(model.z_r))  # the second episode is z_r's
+    assert model.gate_reference_episodes >= 1 and math.isfinite(model.gate_reference)
+    replay = replay_gate(recorder.steps, torch.as_tensor(model.z_r), None, 0)
+    assert model.gate_deployments == replay["deployments"]
 
 
 def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
-    env = XReward(gym.make(ENV_ID, max_episode_steps=20))
-    model = ReLA("BFMPolicy", env, bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
-    model.learn(200)
+    """Saved mid-episode and loaded, the gate goes on from its saved state: the interrupted episode's candidate plays
+    a new episode, judged against the saved reference."""
+    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
+    model.learn(210)
     model.save(tmp_path / "rela.zip")
-    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=XReward(gym.make(ENV_ID, max_episode_steps=20)))
+    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
     for key in ("return_gate", "gate_reference", "gate_reference_episodes", "gate_deployments"):
         assert getattr(loaded, key) == getattr(model, key), key
     for key in ("z_deployed", "z_behaviour"):
         assert torch.equal(getattr(loaded.policy, key), getattr(model.policy, key)), key
-    loaded.learn(200, reset_num_timesteps=False)
-    assert loaded.gate_reference != model.gate_reference or loaded.gate_reference_episodes > model.gate_reference_episodes
+    recorder = GateRecorder()
+    loaded.learn(200, reset_num_timesteps=False, callback=recorder)
+    assert torch.equal(recorder.steps[0]["behaviour"], model.policy.z_behaviour)
+    replay = replay_gate(recorder.steps, model.policy.z_deployed, model.gate_reference, model.gate_reference_episodes)
+    assert loaded.gate_deployments == model.gate_deployments + replay["deployments"]
+    assert loaded.gate_reference == pytest.approx(replay["reference"], abs=1e-4)
+    np.testing.assert_array_equal(loaded.z, replay["deployed"].numpy())
 
 
 def test_return_gate_bad_arguments(bfm):
@@ -562,9 +609,13 @@ def test_return_gate_bad_arguments(bfm):
     with pytest.raises(TypeError, match="return_gate"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate="yes")
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     model = ReLA("BFMPolicy", make_vec_env(ENV_ID, n_envs=2, seed=0), bfm=bfm, return_gate=True, **FAST)
     with pytest.raises(ValueError, match="return_gate.*one env, got 2"):
+        model.learn(10)
+    model = ReLA("BFMPolicy", DummyVecEnv([lambda: gym.make(ENV_ID)]), bfm=bfm, return_gate=True, **FAST)
+    with pytest.raises(ValueError, match="return_gate.*Monitor"):
         model.learn(10)
 
 

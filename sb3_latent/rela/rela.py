@@ -29,6 +29,7 @@ import torch as th
 from stable_baselines3 import TD3
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -164,15 +165,17 @@ class ReLA(BFMAdaptationMixin, TD3):
         projected onto the cap. Only with ``adapt="z"`` and ``residual_critic=True``.
     :param return_gate: if True, the latent the model deploys (``predict(..., deterministic=True)``,
         :attr:`z`, what an evaluation runs) changes only on the evidence of the env's returns (a
-        fifth remedy for the early drop): each training episode is played by the trained z as it
-        was at the episode's start (the candidate z_c, held for the whole episode, plus the
-        exploration noise), and at the episode's end z_c is deployed iff its return passes
+        fifth remedy for the early drop): each training episode is played by one candidate z_c,
+        the trained z as it was when the previous episode ended, held for the whole episode (plus
+        the exploration noise; ``predict(..., deterministic=False)`` acts with it), and at the
+        episode's end z_c is deployed iff its return (SB3's ``Monitor``) passes
         :func:`return_gate_accepts` against the deployed latent's reference R_ref. R_ref starts
         as the mean return of the episodes the initial latent plays (the first one, and every one
         before z first moves, as in the warm start) and becomes R(z_c) when z_c is deployed. The
         training itself (critic, z steps) is plain ReLA's; the returns of the training episodes are
-        the candidates', which can drop. Logged as ``adaptation/gate_deployments`` and
-        ``adaptation/gate_reference``. Only with ``adapt="z"`` and one env.
+        the candidates', which can drop. Logged as ``adaptation/gate_deployments``,
+        ``adaptation/gate_reference`` and ``adaptation/gate_cos_sim_zr`` (of the deployed latent;
+        ``adaptation/cos_sim_zr`` is the trained z's). Only with ``adapt="z"`` and one env.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -291,13 +294,11 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
         self.residual_fit_step = residual_fit_step
         self.return_gate = return_gate
-        #: ``return_gate``: the deployed latent's reference return R_ref (None before the first
-        #: episode ends), the episodes averaged into it, the deployments of a candidate so far,
-        #: and the return of the training episode in progress.
+        #: ``return_gate``: the deployed latent's reference return R_ref (None before its first
+        #: finite episode return), the episodes averaged into it, and the deployments of a candidate so far.
         self.gate_reference: float | None = None
         self.gate_reference_episodes = 0
         self.gate_deployments = 0
-        self._gate_episode_return = 0.0
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -504,6 +505,8 @@ class ReLA(BFMAdaptationMixin, TD3):
             self.logger.record("adaptation/gate_deployments", self.gate_deployments)
             if self.gate_reference is not None:
                 self.logger.record("adaptation/gate_reference", self.gate_reference)
+            deployed = self.policy.z_deployed
+            self.logger.record("adaptation/gate_cos_sim_zr", F.cosine_similarity(deployed, self.policy.z_r, dim=0).item())
         if z_step_scales:
             self.logger.record("train/z_step_scale", np.mean(z_step_scales))
         self._record_adaptation()
@@ -547,12 +550,15 @@ class ReLA(BFMAdaptationMixin, TD3):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        """SB3's, refusing ``return_gate`` on several envs; where SB3 resets the env (these are its
-        conditions), the return of the gated episode in progress starts over with it."""
+        """SB3's, refusing ``return_gate`` on several envs or on an env without SB3's ``Monitor``
+        (whose episode returns the gate reads; SB3 wraps a single env in one)."""
         if self.return_gate and self.n_envs != 1:
             raise ValueError(f"return_gate judges one training episode at a time: it needs one env, got {self.n_envs}")
-        if reset_num_timesteps or self._last_obs is None:
-            self._gate_episode_return = 0.0
+        if self.return_gate and self.env is not None and not self.env.env_is_wrapped(Monitor)[0]:
+            raise ValueError(
+                "return_gate reads the training episodes' returns from SB3's Monitor: wrap the env in "
+                "stable_baselines3.common.monitor.Monitor (make_vec_env does)"
+            )
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     def _store_transition(
@@ -564,26 +570,23 @@ class ReLA(BFMAdaptationMixin, TD3):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """The mixin's, then with ``return_gate`` the env's reward (before any VecNormalize) is
-        added to the episode's return, and an episode's end runs the gate (:meth:`_end_gated_episode`)."""
+        """The mixin's, then with ``return_gate`` an episode's end runs the gate on the Monitor's
+        return of the episode (the env's rewards, before any VecNormalize): :meth:`_end_gated_episode`."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-        if not self.return_gate:
-            return
-        raw = reward if self._vec_normalize_env is None else self._vec_normalize_env.get_original_reward()
-        self._gate_episode_return += float(np.asarray(raw).reshape(-1)[0])
-        if dones[0]:
-            self._end_gated_episode(self._gate_episode_return)
-            self._gate_episode_return = 0.0
+        if self.return_gate and dones[0] and "episode" in infos[0]:
+            self._end_gated_episode(float(infos[0]["episode"]["r"]))
 
     def _end_gated_episode(self, episode_return: float) -> None:
         """``return_gate`` at the end of a training episode of return ``episode_return``: if the
-        deployed latent played it, its reference R_ref becomes the mean of its episodes' returns;
-        otherwise the candidate that played it is deployed iff :func:`return_gate_accepts`. Then
-        the next episode's candidate is the trained z as it is now.
+        deployed latent played it (to float rounding: a z step of no size can still change z's
+        last bits), its reference R_ref becomes the mean of its episodes' returns; otherwise the
+        candidate that played it is deployed iff :func:`return_gate_accepts`. Then the next
+        episode's candidate is the trained z as it is now, once the deployed latent has a finite
+        reference (until then it plays again).
         """
         policy = self.policy
         with th.no_grad():
-            if th.equal(policy.z_behaviour, policy.z_deployed):
+            if th.allclose(policy.z_behaviour, policy.z_deployed, rtol=0.0, atol=1e-6):
                 if math.isfinite(episode_return):
                     self.gate_reference_episodes += 1
                     reference = self.gate_reference or 0.0
@@ -592,7 +595,8 @@ class ReLA(BFMAdaptationMixin, TD3):
                 policy.z_deployed.copy_(policy.z_behaviour)
                 self.gate_reference, self.gate_reference_episodes = episode_return, 1
                 self.gate_deployments += 1
-            policy.z_behaviour.copy_(self.actor.z)
+            if self.gate_reference is not None:
+                policy.z_behaviour.copy_(self.actor.z)
 
     @property
     def z(self) -> np.ndarray:
