@@ -514,41 +514,63 @@ class GateRecorder(BaseCallback):
         return True
 
 
-def replay_gate(steps: list[dict], deployed: torch.Tensor, reference: float | None, count: int) -> dict:
-    """The gate's rule, replayed from recorded steps: each episode is played by one latent, the trained z at the
-    previous episode's end (once the deployed one has a finite reference); the deployed one is averaged into its
-    reference, a candidate is deployed iff its return reaches the reference."""
+def replay_gate(
+    steps: list[dict], k: int, deployed: torch.Tensor, reference: float | None, count: int, candidate_returns: list[float]
+) -> dict:
+    """The gate's rule, replayed from recorded steps: one latent plays until it is tested (a candidate after
+    ``k`` episodes, the deployed one once it has that many finite returns), then the trained z at that episode's end
+    plays; the deployed latent's returns average into its reference, a candidate is deployed iff its mean return
+    reaches the reference. The gate's state at the first step: ``deployed``, ``reference``, ``count`` (the episodes
+    averaged into it), ``candidate_returns``."""
     deployments = rejections = 0
     episode: list[dict] = []
+    candidate_returns = list(candidate_returns)
     expected_behaviour = steps[0]["behaviour"]
     for step in steps:
         episode.append(step)
         assert torch.equal(step["deployed"], deployed)  # the deployed latent changes only at an episode's end
-        assert torch.equal(step["behaviour"], expected_behaviour)  # one candidate per episode
+        assert torch.equal(step["behaviour"], expected_behaviour)  # one candidate until its test
         if not step["done"]:
             continue
         episode_return = sum(s["reward"] for s in episode)
+        episode = []
         if torch.allclose(expected_behaviour, deployed, rtol=0, atol=1e-6):
             if math.isfinite(episode_return):
                 count += 1
                 reference = episode_return if count == 1 else reference + (episode_return - reference) / count
-        elif episode_return >= reference:
-            deployed, reference, count, deployments = expected_behaviour, episode_return, 1, deployments + 1
+            tested = count >= k
         else:
-            rejections += 1
-        if reference is not None:
+            candidate_returns.append(episode_return)
+            tested = len(candidate_returns) == k
+            if tested and np.mean(candidate_returns) >= reference:
+                deployed, reference, count = expected_behaviour, float(np.mean(candidate_returns)), k
+                deployments += 1
+            elif tested:
+                rejections += 1
+            if tested:
+                candidate_returns = []
+        if tested:
             expected_behaviour = step["trained"]
-        episode = []
     return dict(deployed=deployed, reference=reference, count=count, deployments=deployments, rejections=rejections)
 
 
-def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm):
-    """Each training episode is played by one candidate (the trained z at the previous episode's end, while the
-    trained z moves), and the deployed latent -- what predict(deterministic=True) and model.z give -- follows the
-    gate's rule, replayed here from the recorded returns; the warm start's episodes (z_r) average into z_r's reference."""
-    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, return_gate=True, warm_start_steps=40, **FAST)
+@pytest.mark.parametrize("episodes", [1, 3])
+def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episodes):
+    """Each candidate (the trained z at the previous test, while the trained z moves) plays its episodes, and the
+    deployed latent -- what predict(deterministic=True) and model.z give -- follows the gate's rule, replayed here from
+    the recorded returns; the warm start's episodes (z_r) average into z_r's reference."""
+    model = ReLA(
+        "BFMPolicy",
+        gated_env(),
+        bfm=bfm,
+        learning_rate=0.05,
+        return_gate=True,
+        return_gate_episodes=episodes,
+        warm_start_steps=40,
+        **FAST,
+    )
     recorder = GateRecorder()
-    model.learn(400, callback=recorder)
+    model.learn(400 * episodes, callback=recorder)
     steps = recorder.steps
 
     with torch.no_grad():  # the actions came from the latent recorded as the one acting (no exploration noise here)
@@ -556,9 +578,9 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm):
             acted = bfm.act(torch.as_tensor(step["obs"]), step["behaviour"], deterministic=True).numpy()
             np.testing.assert_allclose(step["action"], np.clip(acted, -1, 1), atol=1e-5)
     assert not torch.equal(steps[40]["trained"], steps[59]["trained"])  # the trained z moves within an episode
-    replay = replay_gate(steps, torch.as_tensor(model.z_r), None, 0)
+    replay = replay_gate(steps, episodes, torch.as_tensor(model.z_r), None, 0, [])
     assert replay["deployments"] > 0 and replay["rejections"] > 0
-    assert model.gate_reference_episodes >= 1 and model.gate_deployments == replay["deployments"]
+    assert model.gate_reference_episodes >= episodes and model.gate_deployments == replay["deployments"]
     assert model.gate_reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
     np.testing.assert_array_equal(model.z, replay["deployed"].numpy())
     assert not np.allclose(model.z, model.policy.actor.z.detach().numpy())
@@ -577,25 +599,37 @@ def test_return_gate_waits_for_a_finite_reference(bfm):
         model.learn(200, callback=recorder)
     assert torch.equal(recorder.steps[25]["behaviour"], torch.as_tensor(model.z_r))  # the second episode is z_r's
     assert model.gate_reference_episodes >= 1 and math.isfinite(model.gate_reference)
-    replay = replay_gate(recorder.steps, torch.as_tensor(model.z_r), None, 0)
+    replay = replay_gate(recorder.steps, 1, torch.as_tensor(model.z_r), None, 0, [])
     assert model.gate_deployments == replay["deployments"]
 
 
 def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
     """Saved mid-episode and loaded, the gate goes on from its saved state: the interrupted episode's candidate plays
     a new episode, judged against the saved reference."""
-    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, return_gate=True, action_noise=noise(), **FAST)
-    model.learn(210)
+    model = ReLA(
+        "BFMPolicy",
+        gated_env(),
+        bfm=bfm,
+        learning_rate=0.05,
+        return_gate=True,
+        return_gate_episodes=2,
+        action_noise=noise(),
+        **FAST,
+    )
+    model.learn(230)
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
-    for key in ("return_gate", "gate_reference", "gate_reference_episodes", "gate_deployments"):
+    keys = ("return_gate", "return_gate_episodes", "gate_reference", "gate_reference_episodes", "gate_deployments")
+    for key in (*keys, "gate_candidate_returns"):
         assert getattr(loaded, key) == getattr(model, key), key
+    assert len(model.gate_candidate_returns) == 1  # saved between a candidate's two episodes
     for key in ("z_deployed", "z_behaviour"):
         assert torch.equal(getattr(loaded.policy, key), getattr(model.policy, key)), key
     recorder = GateRecorder()
     loaded.learn(200, reset_num_timesteps=False, callback=recorder)
     assert torch.equal(recorder.steps[0]["behaviour"], model.policy.z_behaviour)
-    replay = replay_gate(recorder.steps, model.policy.z_deployed, model.gate_reference, model.gate_reference_episodes)
+    state = (model.policy.z_deployed, model.gate_reference, model.gate_reference_episodes, model.gate_candidate_returns)
+    replay = replay_gate(recorder.steps, 2, *state)
     assert loaded.gate_deployments == model.gate_deployments + replay["deployments"]
     assert loaded.gate_reference == pytest.approx(replay["reference"], abs=1e-4)
     np.testing.assert_array_equal(loaded.z, replay["deployed"].numpy())
@@ -608,6 +642,10 @@ def test_return_gate_bad_arguments(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, policy_kwargs={"return_gate": True})
     with pytest.raises(TypeError, match="return_gate"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate="yes")
+    with pytest.raises(ValueError, match="return_gate_episodes=0"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, return_gate_episodes=0)
+    with pytest.raises(ValueError, match="return_gate_episodes=2.*set return_gate"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_episodes=2)
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 

@@ -65,14 +65,14 @@ def z_step_accepted(value_before: float, value_after: float, tol: float) -> bool
 
 
 def return_gate_accepts(candidate_return: float, reference_return: float) -> bool:
-    """The test of ReLA's ``return_gate`` at the end of a training episode: the latent z_c that
-    played it becomes the deployed latent iff
+    """The test of ReLA's ``return_gate`` once a candidate latent z_c has played its training
+    episodes: z_c becomes the deployed latent iff
 
         R(z_c) >= R_ref,
 
-    with R(z_c) the episode's undiscounted return and R_ref the reference of the deployed latent
-    (the mean return of the training episodes it played, or the return of the episode that
-    accepted it). A non-finite R(z_c) is rejected.
+    with R(z_c) the mean undiscounted return of those episodes and R_ref the reference of the
+    deployed latent (the mean return of the training episodes it played, or the R(z_c) that
+    deployed it). A non-finite R(z_c) is rejected.
 
     :param candidate_return: R(z_c).
     :param reference_return: R_ref (finite).
@@ -165,17 +165,20 @@ class ReLA(BFMAdaptationMixin, TD3):
         projected onto the cap. Only with ``adapt="z"`` and ``residual_critic=True``.
     :param return_gate: if True, the latent the model deploys (``predict(..., deterministic=True)``,
         :attr:`z`, what an evaluation runs) changes only on the evidence of the env's returns (a
-        fifth remedy for the early drop): each training episode is played by one candidate z_c,
-        the trained z as it was when the previous episode ended, held for the whole episode (plus
-        the exploration noise; ``predict(..., deterministic=False)`` acts with it), and at the
-        episode's end z_c is deployed iff its return (SB3's ``Monitor``) passes
-        :func:`return_gate_accepts` against the deployed latent's reference R_ref. R_ref starts
-        as the mean return of the episodes the initial latent plays (the first one, and every one
-        before z first moves, as in the warm start) and becomes R(z_c) when z_c is deployed. The
+        fifth remedy for the early drop): training episodes are played by one candidate z_c at a
+        time, the trained z as it was when the previous candidate's last episode ended, held for
+        ``return_gate_episodes`` episodes (plus the exploration noise; ``predict(...,
+        deterministic=False)`` acts with it), and then z_c is deployed iff its mean return over
+        them (SB3's ``Monitor``) passes :func:`return_gate_accepts` against the deployed latent's
+        reference R_ref. R_ref starts as the mean return of the episodes the initial latent plays
+        (at least ``return_gate_episodes`` with finite returns, and every one before z first moves,
+        as in the warm start) and becomes R(z_c) when z_c is deployed. The
         training itself (critic, z steps) is plain ReLA's; the returns of the training episodes are
         the candidates', which can drop. Logged as ``adaptation/gate_deployments``,
         ``adaptation/gate_reference`` and ``adaptation/gate_cos_sim_zr`` (of the deployed latent;
         ``adaptation/cos_sim_zr`` is the trained z's). Only with ``adapt="z"`` and one env.
+    :param return_gate_episodes: the training episodes each candidate of ``return_gate`` plays
+        before its test (>= 1): more episodes, a less noisy test, fewer candidates.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -228,6 +231,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         z_acceptance_tol: float = 0.0,
         residual_fit_step: bool = False,
         return_gate: bool = False,
+        return_gate_episodes: int = 1,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -259,6 +263,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "batch_size": batch_size,
                 "gradient_steps": gradient_steps,
                 "policy_delay": policy_delay,
+                "return_gate_episodes": return_gate_episodes,
             },
             bools={
                 "residual_critic": residual_critic,
@@ -281,6 +286,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             z_acceptance_tol,
             residual_fit_step,
             return_gate,
+            return_gate_episodes,
             adapt,
             residual_critic,
             z_init,
@@ -293,12 +299,14 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.trust_region_min_cos = trust_region_min_cos
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
         self.residual_fit_step = residual_fit_step
-        self.return_gate = return_gate
+        self.return_gate, self.return_gate_episodes = return_gate, return_gate_episodes
         #: ``return_gate``: the deployed latent's reference return R_ref (None before its first
-        #: finite episode return), the episodes averaged into it, and the deployments of a candidate so far.
+        #: finite episode return), the episodes averaged into it, the deployments of a candidate
+        #: so far, and the returns of the episodes the candidate now playing has played.
         self.gate_reference: float | None = None
         self.gate_reference_episodes = 0
         self.gate_deployments = 0
+        self.gate_candidate_returns: list[float] = []
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -342,6 +350,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         tol: float,
         residual_fit_step: bool,
         return_gate: bool,
+        return_gate_episodes: int,
         adapt: str,
         residual_critic: bool,
         z_init: str,
@@ -357,6 +366,10 @@ class ReLA(BFMAdaptationMixin, TD3):
             raise ValueError(f"z_acceptance_tol={tol}: expected a finite tolerance >= 0")
         if z_acceptance is None and tol != 0:
             raise ValueError(f"z_acceptance_tol={tol} is used by the z acceptance test: set z_acceptance too")
+        if return_gate_episodes < 1:
+            raise ValueError(f"return_gate_episodes={return_gate_episodes}: expected >= 1")
+        if not return_gate and return_gate_episodes != 1:
+            raise ValueError(f"return_gate_episodes={return_gate_episodes} is used by the return gate: set return_gate too")
         if z_acceptance is not None and z_acceptance not in Z_ACCEPTANCE_MODES:
             raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
         on_z = {
@@ -580,9 +593,10 @@ class ReLA(BFMAdaptationMixin, TD3):
         """``return_gate`` at the end of a training episode of return ``episode_return``: if the
         deployed latent played it (to float rounding: a z step of no size can still change z's
         last bits), its reference R_ref becomes the mean of its episodes' returns; otherwise the
-        candidate that played it is deployed iff :func:`return_gate_accepts`. Then the next
-        episode's candidate is the trained z as it is now, once the deployed latent has a finite
-        reference (until then it plays again).
+        return joins the candidate's, and once it has ``return_gate_episodes`` of them the
+        candidate is deployed iff :func:`return_gate_accepts` their mean. After a test (or an
+        episode of the deployed latent once it has that many finite returns) the next candidate
+        is the trained z as it is now.
         """
         policy = self.policy
         with th.no_grad():
@@ -591,11 +605,18 @@ class ReLA(BFMAdaptationMixin, TD3):
                     self.gate_reference_episodes += 1
                     reference = self.gate_reference or 0.0
                     self.gate_reference = reference + (episode_return - reference) / self.gate_reference_episodes
-            elif self.gate_reference is not None and return_gate_accepts(episode_return, self.gate_reference):
-                policy.z_deployed.copy_(policy.z_behaviour)
-                self.gate_reference, self.gate_reference_episodes = episode_return, 1
-                self.gate_deployments += 1
-            if self.gate_reference is not None:
+                tested = self.gate_reference_episodes >= self.return_gate_episodes
+            else:
+                self.gate_candidate_returns.append(episode_return)
+                tested = len(self.gate_candidate_returns) == self.return_gate_episodes
+                if tested:
+                    candidate_return = float(np.mean(self.gate_candidate_returns))
+                    self.gate_candidate_returns = []
+                    if self.gate_reference is not None and return_gate_accepts(candidate_return, self.gate_reference):
+                        policy.z_deployed.copy_(policy.z_behaviour)
+                        self.gate_reference, self.gate_reference_episodes = candidate_return, self.return_gate_episodes
+                        self.gate_deployments += 1
+            if tested:
                 policy.z_behaviour.copy_(self.actor.z)
 
     @property
