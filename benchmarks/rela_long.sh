@@ -7,9 +7,9 @@
 #   bash benchmarks/rela_long.sh long    # 50 episodes, evaluated every 5, on 2 tasks per domain, 2 seeds: ReLA with
 #                                        # each domain's settings, its trust region, z-acceptance and residual-fit
 #                                        # step variants, the trust region and the residual-fit step together, the
-#                                        # return gate, LoLA at the same env-step budget (its zoo learning rate 0.15
-#                                        # and the paper's 0.05),
-#                                        # and TD3(I) on one task per domain, one seed
+#                                        # return gate (1 and 3 episodes per candidate), LoLA at the same env-step
+#                                        # budget (its zoo learning rate 0.15 and the paper's 0.05), and TD3(I) on
+#                                        # one task per domain, one seed
 #
 # A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
 # RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
@@ -41,6 +41,8 @@ for domain in pointmass_maze walker cheetah quadruped; do
       --set trust_region_min_cos=0.99 --set residual_fit_step=true "$@"
     python benchmarks/adaptation.py $long --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 ${!var:-} \
       --set return_gate=true "$@"
+    python benchmarks/adaptation.py $long --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 ${!var:-} \
+      --set return_gate=true --set return_gate_episodes=3 "$@"
     python benchmarks/adaptation.py $long --algos lola --tasks "${long_tasks[$domain]}" --seeds 2 "$@"
     python benchmarks/adaptation.py $long --algos lola --tasks "${long_tasks[$domain]}" --seeds 2 \
       --set learning_rate=0.05 "$@"
