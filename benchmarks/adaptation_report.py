@@ -6,8 +6,11 @@ after each grid command, and a summary of several grids by domain and over all t
 
 The summary takes each run's last evaluation (its budget), and gives per domain (and BFM) and
 over all the grids' tasks: the budgets, the runs, the mean zero-shot and adapted returns and the
-rliable IQM of the improvement over zero-shot with its 95% bootstrap interval; one plot panel
-per domain shows the improvement curves. Text below :data:`HAND_WRITTEN_MARKER` survives a rewrite.
+rliable IQM of the improvement over zero-shot with its 95% bootstrap interval, and how many runs
+fell below zero-shot's spread at some evaluation; one plot panel per domain shows the improvement
+curves. ``--budget N`` summarises every run at N episodes (runs of different lengths side by side)
+and ``--algos`` keeps some algorithm labels only. Text below :data:`HAND_WRITTEN_MARKER` survives a
+rewrite.
 """
 
 from __future__ import annotations
@@ -331,14 +334,30 @@ def final_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return list(last.values())
 
 
+def runs_below_zero_shot(rows: list[dict[str, Any]]) -> set[tuple]:
+    """The runs, as (BFM, task, algorithm, seed), with an evaluation after their first update whose
+    mean return is below zero-shot's spread: the mean minus the std of the run's own evaluation of
+    pi_{z_r} at 0 episodes (a run without that evaluation is never counted)."""
+    zero = {(r["bfm"], r["task"], r["algo"], r["seed"]): r for r in rows if r["episodes"] == 0}
+    below = set()
+    for row in rows:
+        key = (row["bfm"], row["task"], row["algo"], row["seed"])
+        if row["episodes"] > 0 and key in zero and row["return_mean"] < zero[key]["return_mean"] - zero[key]["return_std"]:
+            below.add(key)
+    return below
+
+
 def summary_lines(rows: list[dict[str, Any]]) -> list[str]:
     """The summary table: per domain and BFM, then over all tasks, one line per algorithm at its
-    final budget(s): runs, mean zero-shot and adapted return, IQM improvement % [95% CI]."""
+    final budget(s): runs, mean zero-shot and adapted return, the runs that fell below zero-shot's
+    spread at some evaluation (:func:`runs_below_zero_shot`), IQM improvement % [95% CI]."""
     finals = final_rows(rows)
+    below = runs_below_zero_shot(rows)
     groups = sorted({(domain_of(r["task"]), r["bfm"]) for r in finals})
     lines = [
-        "| domain (BFM) | algo | episodes | tasks | runs | zero-shot | adapted | IQM improvement % [95% CI] |",
-        "|---|---|---|---:|---:|---:|---:|---|",
+        "| domain (BFM) | algo | episodes | tasks | runs | zero-shot | adapted | runs ever below "
+        "| IQM improvement % [95% CI] |",
+        "|---|---|---|---:|---:|---:|---:|---:|---|",
     ]
     for group in [*groups, None]:
         cell = finals if group is None else [r for r in finals if (domain_of(r["task"]), r["bfm"]) == group]
@@ -356,7 +375,8 @@ def summary_lines(rows: list[dict[str, Any]]) -> list[str]:
             lines.append(
                 f"| {label} | {algo} | {'/'.join(str(e) for e in sorted({r['episodes'] for r in runs}))} "
                 f"| {len({r['task'] for r in runs})} | {len(runs)} | {np.mean([r['zero_shot'] for r in runs]):.1f} "
-                f"| {np.mean([r['return_mean'] for r in runs]):.1f} | {text} |"
+                f"| {np.mean([r['return_mean'] for r in runs]):.1f} "
+                f"| {sum((r['bfm'], r['task'], r['algo'], r['seed']) in below for r in runs)} | {text} |"
             )
     return lines
 
@@ -381,14 +401,30 @@ def plot_domains(rows: list[dict[str, Any]], png: Path) -> None:
     plt.close(fig)
 
 
-def write_summary(grids: list[Path], out: Path, command: str) -> Path:
-    """The summary of the grids' ``runs.csv`` files as ``out`` (markdown) and ``<out stem>.png``."""
+def write_summary(
+    grids: list[Path], out: Path, command: str, budget: int | None = None, algos: list[str] | None = None
+) -> Path:
+    """The summary of the grids' ``runs.csv`` files as ``out`` (markdown) and ``<out stem>.png``.
+
+    :param budget: if given, each run is cut at its evaluations up to this many episodes (runs
+        with a larger budget are summarised at their evaluation at or before it)
+    :param algos: if given, only these algorithm labels (as in the CSV, variants included)
+    """
     rows = []
     for grid in grids:
         csv_path = grid / "runs.csv"
         if not csv_path.is_file():
             raise FileNotFoundError(f"{grid}: no runs.csv (a folder written by benchmarks/adaptation.py --out)")
         rows += read_rows(csv_path)
+    if algos is not None:
+        missing = sorted(set(algos) - {r["algo"] for r in rows})
+        if missing:
+            raise ValueError(f"--algos: no run of {missing} in the grids' runs.csv files")
+        rows = [r for r in rows if r["algo"] in algos]
+    if budget is not None:
+        if budget < 1:
+            raise ValueError(f"--budget must be at least 1 episode, got {budget}")
+        rows = [r for r in rows if r["episodes"] <= budget]
     out.parent.mkdir(parents=True, exist_ok=True)
     png = out.with_suffix(".png")
     plot_domains(rows, png)
@@ -400,14 +436,21 @@ def write_summary(grids: list[Path], out: Path, command: str) -> Path:
         + ", ".join(f"`{grid}`" for grid in grids)
         + " (each grid's `adaptation.md` has its commands, curves and per-task returns).",
         "",
-        "Each run's last evaluation (its budget in episodes); returns are means over runs; the improvement over "
+        (
+            "Each run's last evaluation (its budget in episodes)"
+            if budget is None
+            else f"Each run's last evaluation at or before {budget} episodes"
+        )
+        + (f", of {', '.join(f'`{a}`' for a in algos)} only" if algos is not None else "")
+        + "; returns are means over runs; the improvement over "
         "zero-shot in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval (none "
         f"below {MIN_RUNS_FOR_INTERVAL} runs with a defined %). Runs whose zero-shot return is below 1 in absolute "
         "value have no defined % and are left out of that column. A row covers the tasks its algorithm ran (its "
         "`tasks` column): a variant run on part of a domain is not comparable with a row over all of it. Zero-shot is "
         "each run's own evaluation of its initial policy (pi_{z_r}) before any update (the same env seeds, under its "
         "command's matmul precision), so it differs a little between algorithms; each % compares a run with its own "
-        "zero-shot.",
+        "zero-shot. `runs ever below` counts the runs with an evaluation below zero-shot's spread (its mean minus its "
+        "std over the evaluation episodes).",
         "",
         f"![improvement by domain]({png.name})",
         "",
@@ -420,8 +463,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("grids", nargs="+", type=Path, help="folders written by benchmarks/adaptation.py --out")
     parser.add_argument("--out", type=Path, required=True, help="the summary's markdown file")
+    parser.add_argument("--budget", type=int, help="summarise every run at its last evaluation up to this many episodes")
+    parser.add_argument("--algos", help="comma-separated algorithm labels of runs.csv to keep (variants included)")
     args = parser.parse_args(argv)
-    print(f"wrote {write_summary(args.grids, args.out, 'python ' + ' '.join(sys.argv))}")
+    algos = None if args.algos is None else [a.strip() for a in re.split(r",(?![^\[]*\])", args.algos)]
+    print(f"wrote {write_summary(args.grids, args.out, 'python ' + ' '.join(sys.argv), args.budget, algos)}")
 
 
 if __name__ == "__main__":

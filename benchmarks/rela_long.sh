@@ -10,16 +10,21 @@
 #                                        # return gate (1 and 3 episodes per candidate), LoLA at the same env-step
 #                                        # budget (its zoo learning rate 0.15 and the paper's 0.05), and TD3(I) on
 #                                        # one task per domain, one seed
+#   bash benchmarks/rela_long.sh gate    # the return gate (3 episodes per candidate) on the other 11 of the 19 tasks,
+#                                        # 20 episodes, evaluated every 5, seed 0: with the long runs' first 20
+#                                        # episodes, the gate on all 19 tasks
 #
 # A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
 # RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
 # benchmarks/rank_sweep.py ranks a sweep folder's variants. UTD 8 is left out: it costs 8x per env step.
 set -euo pipefail
-stage=${1:?usage: rela_long.sh sweep|long [adaptation.py arguments]}
+stage=${1:?usage: rela_long.sh sweep|long|gate [adaptation.py arguments]}
 shift
 mp="--matmul-precision medium"
 declare -A sweep_task=([pointmass_maze]=reach_top_left [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
 declare -A long_tasks=([pointmass_maze]=reach_top_left,loop [walker]=walk,run [cheetah]=walk_backward,run [quadruped]=stand,walk)
+declare -A gate_tasks=([pointmass_maze]=reach_top_right,reach_bottom_left,reach_bottom_right,square,fast_slow
+  [walker]=stand,flip [cheetah]=walk,run_backward [quadruped]=run,jump)
 declare -A td3_task=([pointmass_maze]=loop [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
 for domain in pointmass_maze walker cheetah quadruped; do
   base="--preset cpu --bfm ${domain}_fb --domain $domain --ray $mp"
@@ -47,8 +52,11 @@ for domain in pointmass_maze walker cheetah quadruped; do
     python benchmarks/adaptation.py $long --algos lola --tasks "${long_tasks[$domain]}" --seeds 2 \
       --set learning_rate=0.05 "$@"
     python benchmarks/adaptation.py $long --algos td3_init --tasks "${td3_task[$domain]}" --seeds 1 "$@"
+  elif [ "$stage" = gate ]; then
+    python benchmarks/adaptation.py $base --algos rela --tasks "${gate_tasks[$domain]}" --seeds 1 --episodes 20 \
+      --eval-every 5 --set return_gate=true --set return_gate_episodes=3 --out benchmarks/results/return_gate/$domain "$@"
   else
-    echo "rela_long.sh: unknown stage $stage (sweep or long)" >&2
+    echo "rela_long.sh: unknown stage $stage (sweep, long or gate)" >&2
     exit 2
   fi
 done

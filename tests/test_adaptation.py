@@ -287,6 +287,54 @@ def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tm
         report.write_summary([tmp_path / "nowhere"], out, "cmd")
 
 
+def test_the_summary_counts_the_runs_below_zero_shot_and_cuts_runs_at_a_budget(tmp_path, load_benchmark):
+    report = load_benchmark("adaptation_report")
+    # Zero-shot 100 +- 10. Seed 0 dips to 85 at 10 episodes (below 90) and ends at 150; seed 1 dips to 95 (within the
+    # spread) and ends at 150; seed 2 is at 80 at 20 episodes only (below, after the budget of 10).
+    path = {0: (85.0, 150.0), 1: (95.0, 150.0), 2: (120.0, 80.0)}
+    rows = [
+        {
+            "bfm": "walker_fb",
+            "task": "sb3_latent/walker-walk-v0",
+            "algo": algo,
+            "seed": seed,
+            "episodes": episodes,
+            "env_steps": 1000 * episodes,
+            "return_mean": ret,
+            "return_std": 10.0,
+            "zero_shot": 100.0,
+            "improvement_pct": ret - 100.0,
+            "cos_sim_zr": 1.0,
+            "wall_s": 1.0,
+        }
+        for algo in ("rela", "lola")
+        for seed in (0, 1, 2)
+        for episodes, ret in zip((0, 10, 20), (100.0, *path[seed]), strict=True)
+    ]
+    (tmp_path / "walker").mkdir()
+    with (tmp_path / "walker" / "runs.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=report.FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    assert report.runs_below_zero_shot(rows[:9]) == {("walker_fb", "sb3_latent/walker-walk-v0", "rela", s) for s in (0, 2)}
+
+    def table(**kwargs) -> dict[tuple, list[str]]:
+        out = tmp_path / "summary.md"
+        report.write_summary([tmp_path / "walker"], out, "cmd", **kwargs)
+        lines = [line for line in out.read_text().splitlines() if line.startswith("| all |")]
+        return {tuple(c.strip() for c in line.split("|")[2:4]): [c.strip() for c in line.split("|")[4:-1]] for line in lines}
+
+    full = table()
+    assert set(full) == {("lola", "20"), ("rela", "20")} and full[("rela", "20")][4] == "2"
+    cut = table(budget=10, algos=["rela"])
+    assert set(cut) == {("rela", "10")}
+    assert cut[("rela", "10")][2:5] == ["100.0", f"{(85 + 95 + 120) / 3:.1f}", "1"]
+    with pytest.raises(ValueError, match=r"rela\[trust"):
+        table(algos=["rela[trust_region_min_cos=0.99]"])
+    with pytest.raises(ValueError, match="budget"):
+        table(budget=0)
+
+
 def test_block_steppers_overshoot_each_budget_point_by_less_than_a_block(monkeypatch, load_benchmark):
     """LoLA learns in blocks (one update = k x m x n env steps): an evaluation point must be
     labelled with its budget and the overshoot must not accumulate over the points."""
