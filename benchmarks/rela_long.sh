@@ -63,4 +63,7 @@ done
 if [ "$stage" = long ]; then
   python benchmarks/adaptation_report.py benchmarks/results/rela_long/{pointmass_maze,walker,cheetah,quadruped} \
     --out benchmarks/results/rela_long/summary.md
+elif [ "$stage" = gate ]; then
+  python benchmarks/adaptation_report.py benchmarks/results/{return_gate,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
+    --algos "rela[return_gate=True,return_gate_episodes=3]" --budget 20 --out benchmarks/results/return_gate/summary.md
 fi
