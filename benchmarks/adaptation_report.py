@@ -337,8 +337,9 @@ def final_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def runs_below_zero_shot(rows: list[dict[str, Any]]) -> set[tuple]:
     """The runs, as (BFM, task, algorithm, seed), with an evaluation after their first update whose
     mean return is below zero-shot's spread: the mean minus the std of the run's own evaluation of
-    pi_{z_r} at 0 episodes (a run without that evaluation is never counted)."""
-    zero = {(r["bfm"], r["task"], r["algo"], r["seed"]): r for r in rows if r["episodes"] == 0}
+    pi_{z_r} at 0 episodes. A run without that evaluation, or whose zero-shot return is below 1 in
+    absolute value (no defined improvement %), is never counted."""
+    zero = {(r["bfm"], r["task"], r["algo"], r["seed"]): r for r in rows if r["episodes"] == 0 and abs(r["return_mean"]) >= 1}
     below = set()
     for row in rows:
         key = (row["bfm"], row["task"], row["algo"], row["seed"])
@@ -445,8 +446,9 @@ def write_summary(
         + "; returns are means over runs; the improvement over "
         "zero-shot in % is rliable's IQM over the runs (tasks x seeds pooled) with a 95% bootstrap interval (none "
         f"below {MIN_RUNS_FOR_INTERVAL} runs with a defined %). Runs whose zero-shot return is below 1 in absolute "
-        "value have no defined % and are left out of that column. A row covers the tasks its algorithm ran (its "
-        "`tasks` column): a variant run on part of a domain is not comparable with a row over all of it. Zero-shot is "
+        "value have no defined % and are left out of that column and of `runs ever below`. A row covers the tasks its "
+        "algorithm ran (its `tasks` column): a variant run on part of a domain is not comparable with a row over all "
+        "of it. Zero-shot is "
         "each run's own evaluation of its initial policy (pi_{z_r}) before any update (the same env seeds, under its "
         "command's matmul precision), so it differs a little between algorithms; each % compares a run with its own "
         "zero-shot. `runs ever below` counts the runs with an evaluation below zero-shot's spread (its mean minus its "
