@@ -337,9 +337,13 @@ def final_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def runs_below_zero_shot(rows: list[dict[str, Any]]) -> set[tuple]:
     """The runs, as (BFM, task, algorithm, seed), with an evaluation after their first update whose
     mean return is below zero-shot's spread: the mean minus the std of the run's own evaluation of
-    pi_{z_r} at 0 episodes. A run without that evaluation, or whose zero-shot return is below 1 in
-    absolute value (no defined improvement %), is never counted."""
-    zero = {(r["bfm"], r["task"], r["algo"], r["seed"]): r for r in rows if r["episodes"] == 0 and abs(r["return_mean"]) >= 1}
+    pi_{z_r} at 0 episodes. A run without that evaluation, or without a defined improvement % (the
+    benchmark's NaN where zero-shot is below 1 in absolute value), is never counted."""
+    zero = {
+        (r["bfm"], r["task"], r["algo"], r["seed"]): r
+        for r in rows
+        if r["episodes"] == 0 and np.isfinite(r["improvement_pct"])
+    }
     below = set()
     for row in rows:
         key = (row["bfm"], row["task"], row["algo"], row["seed"])

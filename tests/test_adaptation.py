@@ -317,8 +317,11 @@ def test_the_summary_counts_the_runs_below_zero_shot_and_cuts_runs_at_a_budget(t
         writer.writeheader()
         writer.writerows(rows)
     assert report.runs_below_zero_shot(rows[:9]) == {("walker_fb", "sb3_latent/walker-walk-v0", "rela", s) for s in (0, 2)}
-    tiny = [{**row, "return_mean": row["return_mean"] * 1e-3, "return_std": 1e-5} for row in rows[:9]]
-    assert report.runs_below_zero_shot(tiny) == set()  # zero-shot 0.1: no defined %, never counted
+    tiny = [
+        {**row, "return_mean": row["return_mean"] * 1e-3, "return_std": 1e-5, "improvement_pct": float("nan")}
+        for row in rows[:9]
+    ]
+    assert report.runs_below_zero_shot(tiny) == set()  # zero-shot 0.1: no defined % (NaN in the CSV), never counted
 
     def table(**kwargs) -> dict[tuple, list[str]]:
         out = tmp_path / "summary.md"
