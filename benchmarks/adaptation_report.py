@@ -414,13 +414,23 @@ def write_summary(
     :param budget: if given, each run is cut at its evaluations up to this many episodes (runs
         with a larger budget are summarised at their evaluation at or before it)
     :param algos: if given, only these algorithm labels (as in the CSV, variants included)
+
+    A run (BFM, task, algorithm, seed) in several grids is taken from the first of them that holds
+    it; the summary lists such runs.
     """
-    rows = []
-    for grid in grids:
+    rows: list[dict[str, Any]] = []
+    source: dict[tuple, Path] = {}
+    repeated: dict[tuple, list[Path]] = {}
+    for grid in dict.fromkeys(grids):
         csv_path = grid / "runs.csv"
         if not csv_path.is_file():
             raise FileNotFoundError(f"{grid}: no runs.csv (a folder written by benchmarks/adaptation.py --out)")
-        rows += read_rows(csv_path)
+        for row in read_rows(csv_path):
+            key = (row["bfm"], row["task"], row["algo"], row["seed"])
+            if source.setdefault(key, grid) == grid:
+                rows.append(row)
+            elif grid not in repeated.setdefault(key, [source[key]]):
+                repeated[key].append(grid)
     if algos is not None:
         missing = sorted(set(algos) - {r["algo"] for r in rows})
         if missing:
@@ -458,6 +468,19 @@ def write_summary(
         "zero-shot. `runs ever below` counts the runs with an evaluation below zero-shot's spread (its mean minus its "
         "std over the evaluation episodes).",
         "",
+        *(
+            [
+                "Runs in more than one grid, each taken from the first: "
+                + "; ".join(
+                    f"{algo} on {task}, seed {seed} ({', '.join(f'`{g}`' for g in where)})"
+                    for (_, task, algo, seed), where in sorted(repeated.items())
+                )
+                + ".",
+                "",
+            ]
+            if repeated
+            else []
+        ),
         f"![improvement by domain]({png.name})",
         "",
         *summary_lines(rows),

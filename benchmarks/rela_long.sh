@@ -13,12 +13,14 @@
 #   bash benchmarks/rela_long.sh gate    # the return gate (3 episodes per candidate) on the other 11 of the 19 tasks,
 #                                        # 20 episodes, evaluated every 5, seed 0: with the long runs' first 20
 #                                        # episodes, the gate on all 19 tasks
+#   bash benchmarks/rela_long.sh gate-long   # the same 11 tasks past 20 episodes: 50 episodes, evaluated every 5,
+#                                        # seeds 0-1, in benchmarks/results/return_gate_long/
 #
 # A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
 # RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
 # benchmarks/rank_sweep.py ranks a sweep folder's variants. UTD 8 is left out: it costs 8x per env step.
 set -euo pipefail
-stage=${1:?usage: rela_long.sh sweep|long|gate [adaptation.py arguments]}
+stage=${1:?usage: rela_long.sh sweep|long|gate|gate-long [adaptation.py arguments]}
 shift
 mp="--matmul-precision medium"
 declare -A sweep_task=([pointmass_maze]=reach_top_left [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
@@ -55,15 +57,20 @@ for domain in pointmass_maze walker cheetah quadruped; do
   elif [ "$stage" = gate ]; then
     python benchmarks/adaptation.py $base --algos rela --tasks "${gate_tasks[$domain]}" --seeds 1 --episodes 20 \
       --eval-every 5 --set return_gate=true --set return_gate_episodes=3 --out benchmarks/results/return_gate/$domain "$@"
+  elif [ "$stage" = gate-long ]; then
+    python benchmarks/adaptation.py $base --algos rela --tasks "${gate_tasks[$domain]}" --seeds 2 --episodes 50 \
+      --eval-every 5 --set return_gate=true --set return_gate_episodes=3 --out benchmarks/results/return_gate_long/$domain "$@"
   else
-    echo "rela_long.sh: unknown stage $stage (sweep, long or gate)" >&2
+    echo "rela_long.sh: unknown stage $stage (sweep, long, gate or gate-long)" >&2
     exit 2
   fi
 done
 if [ "$stage" = long ]; then
   python benchmarks/adaptation_report.py benchmarks/results/rela_long/{pointmass_maze,walker,cheetah,quadruped} \
     --out benchmarks/results/rela_long/summary.md
-elif [ "$stage" = gate ]; then
-  python benchmarks/adaptation_report.py benchmarks/results/{return_gate,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
+elif [ "$stage" = gate ] || [ "$stage" = gate-long ]; then
+  python benchmarks/adaptation_report.py benchmarks/results/{return_gate,return_gate_long,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
     --algos "rela[return_gate=True,return_gate_episodes=3]" --budget 20 --out benchmarks/results/return_gate/summary.md
+  python benchmarks/adaptation_report.py benchmarks/results/{return_gate_long,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
+    --algos "rela[return_gate=True,return_gate_episodes=3]" --out benchmarks/results/return_gate_long/summary.md
 fi

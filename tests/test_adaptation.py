@@ -334,6 +334,24 @@ def test_the_summary_counts_the_runs_below_zero_shot_and_cuts_runs_at_a_budget(t
     cut = table(budget=10, algos=["rela"])
     assert set(cut) == {("rela", "10")}
     assert cut[("rela", "10")][2:5] == ["100.0", f"{(85 + 95 + 120) / 3:.1f}", "1"]
+    # A second grid repeating seed 0 of rela without its dip (200 after zero-shot) and adding seed 3 (130): a run in
+    # both grids is taken from the first one listed.
+    (tmp_path / "walker_long").mkdir()
+    more = [{**row, "return_mean": 200.0, "improvement_pct": 100.0} if row["episodes"] else row for row in rows[:3]]
+    more += [{**row, "seed": 3, "return_mean": 130.0, "improvement_pct": 30.0} for row in rows[1:3]]
+    with (tmp_path / "walker_long" / "runs.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=report.FIELDS)
+        writer.writeheader()
+        writer.writerows([*more, {**rows[0], "seed": 3}])
+
+    def merged(*grids: str) -> list[str]:
+        out = tmp_path / "merged.md"
+        report.write_summary([tmp_path / g for g in grids], out, "cmd", algos=["rela"])
+        line = next(line for line in out.read_text().splitlines() if line.startswith("| all | rela |"))
+        return [c.strip() for c in line.split("|")[5:9]]
+
+    assert merged("walker", "walker_long") == ["4", "100.0", f"{(150 + 150 + 80 + 130) / 4:.1f}", "2"]
+    assert merged("walker_long", "walker") == ["4", "100.0", f"{(200 + 150 + 80 + 130) / 4:.1f}", "1"]
     with pytest.raises(ValueError, match=r"rela\[trust"):
         table(algos=["rela[trust_region_min_cos=0.99]"])
     with pytest.raises(ValueError, match="budget"):
