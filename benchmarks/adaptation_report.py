@@ -436,6 +436,7 @@ def write_summary(
         if missing:
             raise ValueError(f"--algos: no run of {missing} in the grids' runs.csv files")
         rows = [r for r in rows if r["algo"] in algos]
+        repeated = {key: where for key, where in repeated.items() if key[2] in algos}
     if budget is not None:
         if budget < 1:
             raise ValueError(f"--budget must be at least 1 episode, got {budget}")
