@@ -324,11 +324,16 @@ def domain_of(task: str) -> str:
     return parse_env_id(task)[0]
 
 
+def run_key(row: dict[str, Any]) -> tuple[str, str, str, int]:
+    """The run a CSV row belongs to: (BFM, task, algorithm, seed)."""
+    return row["bfm"], row["task"], row["algo"], row["seed"]
+
+
 def final_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each run's last evaluation: the row of its largest budget, per (BFM, task, algorithm, seed)."""
     last: dict[tuple, dict[str, Any]] = {}
     for row in rows:
-        key = (row["bfm"], row["task"], row["algo"], row["seed"])
+        key = run_key(row)
         if key not in last or row["episodes"] > last[key]["episodes"]:
             last[key] = row
     return list(last.values())
@@ -339,14 +344,10 @@ def runs_below_zero_shot(rows: list[dict[str, Any]]) -> set[tuple]:
     mean return is below zero-shot's spread: the mean minus the std of the run's own evaluation of
     pi_{z_r} at 0 episodes. A run without that evaluation, or without a defined improvement % (the
     benchmark's NaN where zero-shot is below 1 in absolute value), is never counted."""
-    zero = {
-        (r["bfm"], r["task"], r["algo"], r["seed"]): r
-        for r in rows
-        if r["episodes"] == 0 and np.isfinite(r["improvement_pct"])
-    }
+    zero = {run_key(r): r for r in rows if r["episodes"] == 0 and np.isfinite(r["improvement_pct"])}
     below = set()
     for row in rows:
-        key = (row["bfm"], row["task"], row["algo"], row["seed"])
+        key = run_key(row)
         if row["episodes"] > 0 and key in zero and row["return_mean"] < zero[key]["return_mean"] - zero[key]["return_std"]:
             below.add(key)
     return below
@@ -381,7 +382,7 @@ def summary_lines(rows: list[dict[str, Any]]) -> list[str]:
                 f"| {label} | {algo} | {'/'.join(str(e) for e in sorted({r['episodes'] for r in runs}))} "
                 f"| {len({r['task'] for r in runs})} | {len(runs)} | {np.mean([r['zero_shot'] for r in runs]):.1f} "
                 f"| {np.mean([r['return_mean'] for r in runs]):.1f} "
-                f"| {sum((r['bfm'], r['task'], r['algo'], r['seed']) in below for r in runs)} | {text} |"
+                f"| {sum(run_key(r) in below for r in runs)} | {text} |"
             )
     return lines
 
@@ -426,7 +427,7 @@ def write_summary(
         if not csv_path.is_file():
             raise FileNotFoundError(f"{grid}: no runs.csv (a folder written by benchmarks/adaptation.py --out)")
         for row in read_rows(csv_path):
-            key = (row["bfm"], row["task"], row["algo"], row["seed"])
+            key = run_key(row)
             if source.setdefault(key, grid) == grid:
                 rows.append(row)
             elif grid not in repeated.setdefault(key, [source[key]]):
