@@ -18,7 +18,7 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
 from sb3_latent.rela import rela as rela_module
-from sb3_latent.rela.rela import residual_fit, return_gate_accepts, z_step_accepted
+from sb3_latent.rela.rela import pooled_std, residual_fit, return_gate_accepts, return_gate_min_gain, z_step_accepted
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -470,6 +470,18 @@ def test_return_gate_accepts_a_return_at_least_the_reference():
     assert return_gate_accepts(10.0, 10.0) and return_gate_accepts(10.5, 10.0)
     assert not return_gate_accepts(9.9, 10.0)
     assert not return_gate_accepts(math.nan, 10.0) and not return_gate_accepts(math.inf, -math.inf)
+    assert return_gate_accepts(12.0, 10.0, min_gain=2.0) and not return_gate_accepts(11.9, 10.0, min_gain=2.0)
+    assert not return_gate_accepts(12.0, 10.0, min_gain=math.nan)
+
+
+def test_return_gate_margin_asks_a_gain_of_c_standard_errors_of_a_pooled_spread():
+    groups = [np.array([1.0, 3.0, 8.0]), np.array([10.0, 14.0])]  # two latents' returns around their own means
+    squares = sum(float(((g - g.mean()) ** 2).sum()) for g in groups)
+    sigma = pooled_std(squares, 3)
+    assert sigma == pytest.approx(math.sqrt((np.var(groups[0]) * 3 + np.var(groups[1]) * 2) / 3))
+    assert return_gate_min_gain(2.0, sigma, 3, 2) == pytest.approx(2.0 * sigma * math.sqrt(1 / 3 + 1 / 2))
+    assert return_gate_min_gain(0.0, sigma, 3, 2) == 0.0
+    assert math.isnan(pooled_std(0.0, 0))
 
 
 class XReward(gym.Wrapper):
@@ -515,16 +527,35 @@ class GateRecorder(BaseCallback):
 
 
 def replay_gate(
-    steps: list[dict], k: int, deployed: torch.Tensor, reference: float | None, count: int, candidate_returns: list[float]
+    steps: list[dict],
+    k: int,
+    deployed: torch.Tensor,
+    reference: float | None,
+    count: int,
+    candidate_returns: list[float],
+    margin: float = 0.0,
+    squares: float = 0.0,
+    dof: int = 0,
 ) -> dict:
     """The gate's rule, replayed from recorded steps: one latent plays until it is tested (a candidate after
     ``k`` episodes, the deployed one once it has that many finite returns), then the trained z at that episode's end
     plays; the deployed latent's returns average into its reference, a candidate is deployed iff its mean return
-    reaches the reference. The gate's state at the first step: ``deployed``, ``reference``, ``count`` (the episodes
-    averaged into it), ``candidate_returns``."""
+    reaches the reference plus, with ``margin``, margin * sigma * sqrt(1/k + 1/count), sigma pooled over the returns of
+    each latent around its mean. The gate's state at the first step: ``deployed``, ``reference``, ``count`` (the
+    episodes averaged into it), ``candidate_returns``, and the sum of squares ``squares`` and degrees of freedom ``dof``
+    of the returns before (the returned ``squares`` adds those of the returns since)."""
     deployments = rejections = 0
     episode: list[dict] = []
     candidate_returns = list(candidate_returns)
+    groups: list[list[float]] = [[]]  # each latent's finite returns; the last-but-open one is the deployed latent's
+    deployed_group = groups[0]
+
+    def sum_squares() -> float:
+        return squares + sum(float(((np.array(g) - np.mean(g)) ** 2).sum()) for g in groups if g)
+
+    def sigma() -> float:
+        return math.sqrt(sum_squares() / (dof + sum(max(len(g) - 1, 0) for g in groups)))
+
     expected_behaviour = steps[0]["behaviour"]
     for step in steps:
         episode.append(step)
@@ -538,12 +569,17 @@ def replay_gate(
             if math.isfinite(episode_return):
                 count += 1
                 reference = episode_return if count == 1 else reference + (episode_return - reference) / count
+                deployed_group.append(episode_return)
             tested = count >= k
         else:
             candidate_returns.append(episode_return)
             tested = len(candidate_returns) == k
-            if tested and np.mean(candidate_returns) >= reference:
+            if tested and np.isfinite(candidate_returns).all():
+                groups.append(list(candidate_returns))
+            gain = margin * sigma() * math.sqrt(1 / k + 1 / count) if tested and margin > 0 else 0.0
+            if tested and np.mean(candidate_returns) >= reference + gain:
                 deployed, reference, count = expected_behaviour, float(np.mean(candidate_returns)), k
+                deployed_group = groups[-1]
                 deployments += 1
             elif tested:
                 rejections += 1
@@ -551,14 +587,22 @@ def replay_gate(
                 candidate_returns = []
         if tested:
             expected_behaviour = step["trained"]
-    return dict(deployed=deployed, reference=reference, count=count, deployments=deployments, rejections=rejections)
+    return dict(
+        deployed=deployed,
+        reference=reference,
+        count=count,
+        deployments=deployments,
+        rejections=rejections,
+        squares=sum_squares(),
+    )
 
 
-@pytest.mark.parametrize("episodes", [1, 3])
-def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episodes):
+@pytest.mark.parametrize("episodes, margin", [(1, 0.0), (3, 0.0), (3, 0.5)])
+def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episodes, margin):
     """Each candidate (the trained z at the previous test, while the trained z moves) plays its episodes, and the
     deployed latent -- what predict(deterministic=True) and model.z give -- follows the gate's rule, replayed here from
-    the recorded returns; the warm start's episodes (z_r) average into z_r's reference."""
+    the recorded returns; the warm start's episodes (z_r) average into z_r's reference. With a margin, a candidate
+    needs a gain of margin standard errors of the returns' pooled spread."""
     model = ReLA(
         "BFMPolicy",
         gated_env(),
@@ -566,6 +610,7 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
         learning_rate=0.05,
         return_gate=True,
         return_gate_episodes=episodes,
+        return_gate_margin=margin,
         warm_start_steps=40,
         **FAST,
     )
@@ -578,8 +623,9 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
             acted = bfm.act(torch.as_tensor(step["obs"]), step["behaviour"], deterministic=True).numpy()
             np.testing.assert_allclose(step["action"], np.clip(acted, -1, 1), atol=1e-5)
     assert not torch.equal(steps[40]["trained"], steps[59]["trained"])  # the trained z moves within an episode
-    replay = replay_gate(steps, episodes, torch.as_tensor(model.z_r), None, 0, [])
+    replay = replay_gate(steps, episodes, torch.as_tensor(model.z_r), None, 0, [], margin)
     assert replay["deployments"] > 0 and replay["rejections"] > 0
+    assert model.gate_return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
     assert model.gate_reference_episodes >= episodes and model.gate_deployments == replay["deployments"]
     assert model.gate_reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
     np.testing.assert_array_equal(model.z, replay["deployed"].numpy())
@@ -613,6 +659,7 @@ def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
         learning_rate=0.05,
         return_gate=True,
         return_gate_episodes=2,
+        return_gate_margin=0.5,
         action_noise=noise(),
         **FAST,
     )
@@ -620,7 +667,7 @@ def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
     keys = ("return_gate", "return_gate_episodes", "gate_reference", "gate_reference_episodes", "gate_deployments")
-    for key in (*keys, "gate_candidate_returns"):
+    for key in (*keys, "gate_candidate_returns", "return_gate_margin", "gate_return_ss", "gate_return_dof"):
         assert getattr(loaded, key) == getattr(model, key), key
     assert len(model.gate_candidate_returns) == 1  # saved between a candidate's two episodes
     for key in ("z_deployed", "z_behaviour"):
@@ -629,9 +676,10 @@ def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
     loaded.learn(200, reset_num_timesteps=False, callback=recorder)
     assert torch.equal(recorder.steps[0]["behaviour"], model.policy.z_behaviour)
     state = (model.policy.z_deployed, model.gate_reference, model.gate_reference_episodes, model.gate_candidate_returns)
-    replay = replay_gate(recorder.steps, 2, *state)
+    replay = replay_gate(recorder.steps, 2, *state, margin=0.5, squares=model.gate_return_ss, dof=model.gate_return_dof)
     assert loaded.gate_deployments == model.gate_deployments + replay["deployments"]
     assert loaded.gate_reference == pytest.approx(replay["reference"], abs=1e-4)
+    assert loaded.gate_return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
     np.testing.assert_array_equal(loaded.z, replay["deployed"].numpy())
 
 
@@ -646,6 +694,13 @@ def test_return_gate_bad_arguments(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, return_gate_episodes=0)
     with pytest.raises(ValueError, match="return_gate_episodes=2.*set return_gate"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_episodes=2)
+    for margin in (-1.0, math.nan):
+        with pytest.raises(ValueError, match="return_gate_margin=-?nan|return_gate_margin=-1.0: expected"):
+            ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, return_gate_episodes=2, return_gate_margin=margin)
+    with pytest.raises(ValueError, match="return_gate_margin=1.0 needs.*return_gate_episodes >= 2.*return_gate_episodes=1"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, return_gate_margin=1.0)
+    with pytest.raises(ValueError, match="return_gate_margin=1.0 needs.*return_gate=False"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_margin=1.0)
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 

@@ -64,21 +64,54 @@ def z_step_accepted(value_before: float, value_after: float, tol: float) -> bool
     return math.isfinite(value_after) and value_after >= value_before - tol
 
 
-def return_gate_accepts(candidate_return: float, reference_return: float) -> bool:
+def return_gate_accepts(candidate_return: float, reference_return: float, min_gain: float = 0.0) -> bool:
     """The test of ReLA's ``return_gate`` once a candidate latent z_c has played its training
     episodes: z_c becomes the deployed latent iff
 
-        R(z_c) >= R_ref,
+        R(z_c) >= R_ref + g,
 
-    with R(z_c) the mean undiscounted return of those episodes and R_ref the reference of the
+    with R(z_c) the mean undiscounted return of those episodes, R_ref the reference of the
     deployed latent (the mean return of the training episodes it played, or the R(z_c) that
-    deployed it). A non-finite R(z_c) is rejected.
+    deployed it) and g the gain asked of a candidate (0, or :func:`return_gate_min_gain` with
+    ``return_gate_margin``). A non-finite R(z_c) is rejected.
 
     :param candidate_return: R(z_c).
     :param reference_return: R_ref (finite).
+    :param min_gain: g (finite, >= 0).
     :return: whether z_c is deployed.
     """
-    return math.isfinite(candidate_return) and candidate_return >= reference_return
+    return math.isfinite(candidate_return) and candidate_return >= reference_return + min_gain
+
+
+def return_gate_min_gain(margin: float, pooled_std: float, n_candidate: int, n_reference: int) -> float:
+    """The gain a candidate's mean return must show over the reference with ``return_gate_margin``
+    (a one-sided two-sample test with a pooled variance):
+
+        g = c * sigma * sqrt(1 / n_c + 1 / n_ref),
+
+    with c the margin (standard errors of the difference of the two means), sigma the pooled
+    standard deviation of the training returns around each latent's mean (:func:`pooled_std`),
+    n_c the candidate's episodes and n_ref those averaged into the reference.
+
+    :param margin: c (>= 0; 0: g = 0, the plain gate).
+    :param pooled_std: sigma (finite, >= 0).
+    :param n_candidate: n_c (>= 1).
+    :param n_reference: n_ref (>= 1).
+    :return: g.
+    """
+    return margin * pooled_std * math.sqrt(1.0 / n_candidate + 1.0 / n_reference)
+
+
+def pooled_std(sum_squares: float, dof: int) -> float:
+    """The pooled standard deviation sigma = sqrt(SS / dof) of ``return_gate_margin``: SS sums, over
+    the latents that played training episodes, the squared deviations of each episode's return from
+    its latent's mean, and dof = sum of (episodes - 1). NaN without degrees of freedom.
+
+    :param sum_squares: SS (>= 0).
+    :param dof: dof (>= 0).
+    :return: sigma.
+    """
+    return math.sqrt(sum_squares / dof) if dof > 0 else math.nan
 
 
 def residual_fit(residual: th.Tensor, residual_target: th.Tensor) -> float:
@@ -118,7 +151,8 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``,
-    ``trust_region_min_cos``, ``z_acceptance``, ``residual_fit_step`` and ``return_gate`` (five remedies for the early
+    ``trust_region_min_cos``, ``z_acceptance``, ``residual_fit_step`` and ``return_gate`` (with ``return_gate_margin``;
+    five remedies for the early
     drop: see the parameters), ``adapt="actor"`` (ReLA-a: train all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
@@ -179,6 +213,12 @@ class ReLA(BFMAdaptationMixin, TD3):
         ``adaptation/cos_sim_zr`` is the trained z's). Only with ``adapt="z"`` and one env.
     :param return_gate_episodes: the training episodes each candidate of ``return_gate`` plays
         before its test (>= 1): more episodes, a less noisy test, fewer candidates.
+    :param return_gate_margin: the standard errors c by which a candidate's mean return must beat
+        R_ref (>= 0; 0: the plain gate): the gate asks a gain of :func:`return_gate_min_gain`, with
+        sigma the pooled spread of the training returns played so far (:func:`pooled_std`), so that a
+        candidate whose few episodes are lucky draws of a noisy task (e.g. quadruped's initial
+        orientation) is deployed less often. Logged as ``adaptation/gate_return_std``. Only with
+        ``return_gate`` and ``return_gate_episodes >= 2`` (a spread needs two returns of one latent).
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -232,6 +272,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         residual_fit_step: bool = False,
         return_gate: bool = False,
         return_gate_episodes: int = 1,
+        return_gate_margin: float = 0.0,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -271,7 +312,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "residual_fit_step": residual_fit_step,
                 "return_gate": return_gate,
             },
-            numbers={"z_acceptance_tol": z_acceptance_tol}
+            numbers={"z_acceptance_tol": z_acceptance_tol, "return_gate_margin": return_gate_margin}
             | ({} if trust_region_min_cos is None else {"trust_region_min_cos": trust_region_min_cos}),
         )
         for key in ("adapt", "residual_critic", "return_gate"):
@@ -287,6 +328,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             residual_fit_step,
             return_gate,
             return_gate_episodes,
+            return_gate_margin,
             adapt,
             residual_critic,
             z_init,
@@ -300,13 +342,17 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
         self.residual_fit_step = residual_fit_step
         self.return_gate, self.return_gate_episodes = return_gate, return_gate_episodes
+        self.return_gate_margin = float(return_gate_margin)
         #: ``return_gate``: the deployed latent's reference return R_ref (None before its first
         #: finite episode return), the episodes averaged into it, the deployments of a candidate
-        #: so far, and the returns of the episodes the candidate now playing has played.
+        #: so far, the returns of the episodes the candidate now playing has played, and the sum
+        #: of squares and degrees of freedom of :func:`pooled_std` over the returns played so far.
         self.gate_reference: float | None = None
         self.gate_reference_episodes = 0
         self.gate_deployments = 0
         self.gate_candidate_returns: list[float] = []
+        self.gate_return_ss = 0.0
+        self.gate_return_dof = 0
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -351,6 +397,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         residual_fit_step: bool,
         return_gate: bool,
         return_gate_episodes: int,
+        return_gate_margin: float,
         adapt: str,
         residual_critic: bool,
         z_init: str,
@@ -370,6 +417,13 @@ class ReLA(BFMAdaptationMixin, TD3):
             raise ValueError(f"return_gate_episodes={return_gate_episodes}: expected >= 1")
         if not return_gate and return_gate_episodes != 1:
             raise ValueError(f"return_gate_episodes={return_gate_episodes} is used by the return gate: set return_gate too")
+        if not math.isfinite(return_gate_margin) or return_gate_margin < 0:
+            raise ValueError(f"return_gate_margin={return_gate_margin}: expected a finite margin >= 0")
+        if return_gate_margin > 0 and (not return_gate or return_gate_episodes < 2):
+            raise ValueError(
+                f"return_gate_margin={return_gate_margin} needs the return gate with return_gate_episodes >= 2 (the "
+                f"spread of a candidate's returns), got return_gate={return_gate}, return_gate_episodes={return_gate_episodes}"
+            )
         if z_acceptance is not None and z_acceptance not in Z_ACCEPTANCE_MODES:
             raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
         on_z = {
@@ -518,6 +572,8 @@ class ReLA(BFMAdaptationMixin, TD3):
             self.logger.record("adaptation/gate_deployments", self.gate_deployments)
             if self.gate_reference is not None:
                 self.logger.record("adaptation/gate_reference", self.gate_reference)
+            if self.return_gate_margin > 0 and self.gate_return_dof > 0:
+                self.logger.record("adaptation/gate_return_std", pooled_std(self.gate_return_ss, self.gate_return_dof))
             deployed = self.policy.z_deployed
             self.logger.record("adaptation/gate_cos_sim_zr", F.cosine_similarity(deployed, self.policy.z_r, dim=0).item())
         if z_step_scales:
@@ -594,9 +650,11 @@ class ReLA(BFMAdaptationMixin, TD3):
         deployed latent played it (to float rounding: a z step of no size can still change z's
         last bits), its reference R_ref becomes the mean of its episodes' returns; otherwise the
         return joins the candidate's, and once it has ``return_gate_episodes`` of them the
-        candidate is deployed iff :func:`return_gate_accepts` their mean. After a test (or an
-        episode of the deployed latent once it has that many finite returns) the next candidate
-        is the trained z as it is now.
+        candidate is deployed iff :func:`return_gate_accepts` their mean (with
+        ``return_gate_margin``, by :func:`return_gate_min_gain`). After a test (or an episode of
+        the deployed latent once it has that many finite returns) the next candidate is the
+        trained z as it is now. Finite returns feed the pooled spread (Welford's update for the
+        deployed latent's, a candidate's at its test if all are finite).
         """
         policy = self.policy
         with th.no_grad():
@@ -605,19 +663,36 @@ class ReLA(BFMAdaptationMixin, TD3):
                     self.gate_reference_episodes += 1
                     reference = self.gate_reference or 0.0
                     self.gate_reference = reference + (episode_return - reference) / self.gate_reference_episodes
+                    self.gate_return_ss += (episode_return - reference) * (episode_return - self.gate_reference)
+                    self.gate_return_dof += int(self.gate_reference_episodes > 1)
                 tested = self.gate_reference_episodes >= self.return_gate_episodes
             else:
                 self.gate_candidate_returns.append(episode_return)
                 tested = len(self.gate_candidate_returns) == self.return_gate_episodes
                 if tested:
-                    candidate_return = float(np.mean(self.gate_candidate_returns))
+                    returns = np.asarray(self.gate_candidate_returns)
+                    candidate_return = float(returns.mean())
                     self.gate_candidate_returns = []
-                    if self.gate_reference is not None and return_gate_accepts(candidate_return, self.gate_reference):
+                    if np.isfinite(returns).all():
+                        self.gate_return_ss += float(((returns - candidate_return) ** 2).sum())
+                        self.gate_return_dof += len(returns) - 1
+                    if self.gate_reference is not None and self._gate_accepts(candidate_return):
                         policy.z_deployed.copy_(policy.z_behaviour)
                         self.gate_reference, self.gate_reference_episodes = candidate_return, self.return_gate_episodes
                         self.gate_deployments += 1
             if tested:
                 policy.z_behaviour.copy_(self.actor.z)
+
+    def _gate_accepts(self, candidate_return: float) -> bool:
+        """:func:`return_gate_accepts` of a candidate's mean return against R_ref, asking with
+        ``return_gate_margin`` the gain :func:`return_gate_min_gain` (a NaN spread rejects)."""
+        min_gain = 0.0
+        if self.return_gate_margin > 0:
+            sigma = pooled_std(self.gate_return_ss, self.gate_return_dof)
+            min_gain = return_gate_min_gain(
+                self.return_gate_margin, sigma, self.return_gate_episodes, self.gate_reference_episodes
+            )
+        return return_gate_accepts(candidate_return, self.gate_reference, min_gain)
 
     @property
     def z(self) -> np.ndarray:
