@@ -151,9 +151,9 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     Variants (paper Table 5): ``z_init="random"`` (no-I), ``residual_critic=False`` (no-R, a
     2x1024 TD3 critic from scratch), ``warm_start_steps=5000`` (warm start), ``critic_warmup_steps``,
-    ``trust_region_min_cos``, ``z_acceptance``, ``residual_fit_step`` and ``return_gate`` (with ``return_gate_margin``;
-    five remedies for the early
-    drop: see the parameters), ``adapt="actor"`` (ReLA-a: train all weights of a copy of the BFM actor instead of z).
+    ``trust_region_min_cos``, ``z_acceptance``, ``residual_fit_step`` and ``return_gate`` (with its
+    ``return_gate_margin``; five remedies for the early drop: see the parameters), ``adapt="actor"`` (ReLA-a: train
+    all weights of a copy of the BFM actor instead of z).
 
     A NaN/inf in a loss or a gradient is counted (``train/nonfinite_skipped_critic``,
     ``train/nonfinite_skipped_actor``) and that optimiser step skipped: z keeps its last good
