@@ -637,6 +637,76 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
     assert model.logger.name_to_value["adaptation/gate_deployments"] == replay["deployments"]
 
 
+def episodes_of(steps: list[dict]) -> list[list[dict]]:
+    """Recorded steps split into episodes."""
+    episodes: list[list[dict]] = [[]]
+    for step in steps:
+        episodes[-1].append(step)
+        if step["done"]:
+            episodes.append([])
+    return episodes[:-1]
+
+
+def test_return_gate_paired_duels_from_shared_reset_states(bfm):
+    """With return_gate_paired, each duel is k episodes of the deployed latent then k of one candidate (the trained z
+    at the end of the deployed latent's), the candidate's j-th episode starting where the deployed latent's j-th did,
+    each duel from new starts; the candidate is deployed iff its mean return reaches the deployed latent's in the duel."""
+    k = 2
+    model = ReLA(
+        "BFMPolicy",
+        gated_env(),
+        bfm=bfm,
+        learning_rate=0.05,
+        return_gate=True,
+        return_gate_episodes=k,
+        return_gate_paired=True,
+        action_noise=noise(),
+        **FAST,
+    )
+    recorder = GateRecorder()
+    model.learn(20 * 2 * k * 12, callback=recorder)
+    episodes = episodes_of(recorder.steps)
+    assert len(episodes) == 2 * k * 12
+    deployed, deployments, rejections, starts = torch.as_tensor(model.z_r), 0, 0, []
+    for duel in range(12):
+        played = episodes[2 * k * duel : 2 * k * (duel + 1)]
+        reference, candidate = played[:k], played[k:]
+        assert all(torch.equal(step["behaviour"], deployed) for episode in reference for step in episode)
+        challenger = reference[-1][-1]["trained"]
+        assert all(torch.equal(step["behaviour"], challenger) for episode in candidate for step in episode)
+        for ours, theirs in zip(reference, candidate, strict=True):
+            np.testing.assert_array_equal(ours[0]["obs"], theirs[0]["obs"])
+        starts.append(reference[0][0]["obs"])
+        reference_return, candidate_return = (
+            np.mean([sum(s["reward"] for s in e) for e in g]) for g in (reference, candidate)
+        )
+        if candidate_return >= reference_return:
+            deployed, deployments = challenger, deployments + 1
+        else:
+            rejections += 1
+    assert deployments > 0 and rejections > 0 and model.gate_deployments == deployments
+    assert not np.allclose(starts[0], starts[1])  # each duel draws new reset seeds
+    np.testing.assert_array_equal(model.z, deployed.numpy())
+
+
+def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
+    """Saved mid-duel, a loaded model keeps its deployed latent and counts, and its next learn starts a new duel:
+    the deployed latent plays first, from new seeds."""
+    kwargs = dict(return_gate=True, return_gate_episodes=2, return_gate_paired=True, action_noise=noise())
+    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, **kwargs, **FAST)
+    model.learn(20 * 7 + 7)  # in the second duel, after its candidate's first episode
+    assert len(model.gate_duel_reference_returns) == 2 and len(model.gate_candidate_returns) == 1
+    model.save(tmp_path / "rela.zip")
+    loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
+    for key in ("return_gate_paired", "gate_deployments", "gate_duel_seeds", "gate_duel_reference_returns"):
+        assert getattr(loaded, key) == getattr(model, key), key
+    np.testing.assert_array_equal(loaded.z, model.z)
+    recorder = GateRecorder()
+    loaded.learn(20, reset_num_timesteps=False, callback=recorder)
+    assert all(torch.equal(step["behaviour"], model.policy.z_deployed) for step in recorder.steps)
+    assert loaded.gate_duel_seeds != model.gate_duel_seeds and len(loaded.gate_duel_reference_returns) == 1
+
+
 def test_return_gate_waits_for_a_finite_reference(bfm):
     """A NaN reward in the first episode gives z_r no reference: z_r plays again (no candidate could be judged)."""
     model = ReLA("BFMPolicy", gated_env(nan_steps=(5,)), bfm=bfm, learning_rate=0.05, return_gate=True, **FAST)
@@ -701,6 +771,8 @@ def test_return_gate_bad_arguments(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate=True, return_gate_margin=1.0)
     with pytest.raises(ValueError, match="return_gate_margin=1.0 needs.*return_gate=False"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_margin=1.0)
+    with pytest.raises(ValueError, match="return_gate_paired.*set return_gate"):
+        ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_paired=True)
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 

@@ -219,6 +219,15 @@ class ReLA(BFMAdaptationMixin, TD3):
         candidate whose few episodes are lucky draws of a noisy task (e.g. quadruped's initial
         orientation) is deployed less often. Logged as ``adaptation/gate_return_std``. Only with
         ``return_gate`` and ``return_gate_episodes >= 2`` (a spread needs two returns of one latent).
+    :param return_gate_paired: if True, each test of ``return_gate`` is a duel from shared reset
+        states: the deployed latent plays ``return_gate_episodes`` episodes from fresh reset seeds
+        (drawn from NumPy's generator, which ``seed`` seeds), then the candidate (the trained z at
+        that moment) plays from the same seeds, and R_ref is the deployed latent's mean return in
+        that duel. The spread of returns across initial states (e.g. quadruped's orientation) then
+        falls on both sides of the test alike, and R_ref is never a lucky candidate's old score.
+        Twice the episodes per candidate. The gate reseeds the env after each training episode
+        (``VecEnv.seed`` and a reset: SB3's ``Monitor`` must allow early resets, its default); a
+        ``learn`` that resets the env, or one after ``load``, starts a new duel. Only with ``return_gate``.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -273,6 +282,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         return_gate: bool = False,
         return_gate_episodes: int = 1,
         return_gate_margin: float = 0.0,
+        return_gate_paired: bool = False,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float | None = None,
@@ -311,6 +321,7 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "optimize_memory_usage": optimize_memory_usage,
                 "residual_fit_step": residual_fit_step,
                 "return_gate": return_gate,
+                "return_gate_paired": return_gate_paired,
             },
             numbers={"z_acceptance_tol": z_acceptance_tol, "return_gate_margin": return_gate_margin}
             | ({} if trust_region_min_cos is None else {"trust_region_min_cos": trust_region_min_cos}),
@@ -329,6 +340,7 @@ class ReLA(BFMAdaptationMixin, TD3):
             return_gate,
             return_gate_episodes,
             return_gate_margin,
+            return_gate_paired,
             adapt,
             residual_critic,
             z_init,
@@ -342,7 +354,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.z_acceptance, self.z_acceptance_tol = z_acceptance, float(z_acceptance_tol)
         self.residual_fit_step = residual_fit_step
         self.return_gate, self.return_gate_episodes = return_gate, return_gate_episodes
-        self.return_gate_margin = float(return_gate_margin)
+        self.return_gate_margin, self.return_gate_paired = float(return_gate_margin), return_gate_paired
         #: ``return_gate``: the deployed latent's reference return R_ref (None before its first
         #: finite episode return), the episodes averaged into it, the deployments of a candidate
         #: so far, the returns of the episodes the candidate now playing has played, and the sum
@@ -353,6 +365,9 @@ class ReLA(BFMAdaptationMixin, TD3):
         self.gate_candidate_returns: list[float] = []
         self.gate_return_ss = 0.0
         self.gate_return_dof = 0
+        #: ``return_gate_paired``: the reset seeds of the duel now played, and the deployed latent's returns in it.
+        self.gate_duel_seeds: list[int] = []
+        self.gate_duel_reference_returns: list[float] = []
         #: Actor steps whose z was rejected by ``z_acceptance`` and restored.
         self.z_rejections = 0
         self._nonfinite_skips = {"critic": 0, "actor": 0}
@@ -398,6 +413,7 @@ class ReLA(BFMAdaptationMixin, TD3):
         return_gate: bool,
         return_gate_episodes: int,
         return_gate_margin: float,
+        return_gate_paired: bool,
         adapt: str,
         residual_critic: bool,
         z_init: str,
@@ -424,6 +440,8 @@ class ReLA(BFMAdaptationMixin, TD3):
                 f"return_gate_margin={return_gate_margin} needs the return gate with return_gate_episodes >= 2 (the "
                 f"spread of a candidate's returns), got return_gate={return_gate}, return_gate_episodes={return_gate_episodes}"
             )
+        if return_gate_paired and not return_gate:
+            raise ValueError("return_gate_paired=True makes each test of the return gate a duel: set return_gate too")
         if z_acceptance is not None and z_acceptance not in Z_ACCEPTANCE_MODES:
             raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
         on_z = {
@@ -628,7 +646,11 @@ class ReLA(BFMAdaptationMixin, TD3):
                 "return_gate reads the training episodes' returns from SB3's Monitor: wrap the env in "
                 "stable_baselines3.common.monitor.Monitor (make_vec_env does)"
             )
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        fresh_env = reset_num_timesteps or self._last_obs is None
+        setup = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if self.return_gate and self.return_gate_paired and fresh_env:
+            self._start_duel()
+        return setup
 
     def _store_transition(
         self,
@@ -643,7 +665,11 @@ class ReLA(BFMAdaptationMixin, TD3):
         return of the episode (the env's rewards, before any VecNormalize): :meth:`_end_gated_episode`."""
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         if self.return_gate and dones[0] and "episode" in infos[0]:
-            self._end_gated_episode(float(infos[0]["episode"]["r"]))
+            episode_return = float(infos[0]["episode"]["r"])
+            if self.return_gate_paired:
+                self._end_duel_episode(episode_return)
+            else:
+                self._end_gated_episode(episode_return)
 
     def _end_gated_episode(self, episode_return: float) -> None:
         """``return_gate`` at the end of a training episode of return ``episode_return``: if the
@@ -682,6 +708,55 @@ class ReLA(BFMAdaptationMixin, TD3):
                         self.gate_deployments += 1
             if tested:
                 policy.z_behaviour.copy_(self.actor.z)
+
+    def _start_duel(self) -> None:
+        """``return_gate_paired``: a new duel, with fresh reset seeds; the deployed latent plays
+        first, from the first seed."""
+        self.gate_duel_seeds = [int(seed) for seed in np.random.randint(0, 2**31 - 1, size=self.return_gate_episodes)]
+        self.gate_duel_reference_returns, self.gate_candidate_returns = [], []
+        with th.no_grad():
+            self.policy.z_behaviour.copy_(self.policy.z_deployed)
+        self._reset_env(self.gate_duel_seeds[0])
+
+    def _reset_env(self, seed: int) -> None:
+        """Reset the (single) env from reset seed ``seed``, as the next episode's start."""
+        assert self.env is not None
+        self.env.seed(seed)
+        self._last_obs = self.env.reset()  # type: ignore[assignment]
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = self._vec_normalize_env.get_original_obs()
+
+    def _end_duel_episode(self, episode_return: float) -> None:
+        """``return_gate_paired`` at the end of a training episode of return ``episode_return``:
+        the deployed latent's returns fill the duel's reference, then the candidate's; after the
+        candidate's last episode it is deployed iff :func:`return_gate_accepts` its mean against
+        the reference's (a non-finite one rejects), both groups feed the pooled spread if finite,
+        and a new duel starts. Otherwise the next episode starts from the duel's next seed.
+        """
+        k = self.return_gate_episodes
+        if len(self.gate_duel_reference_returns) < k:
+            self.gate_duel_reference_returns.append(episode_return)
+            if len(self.gate_duel_reference_returns) == k:
+                with th.no_grad():
+                    self.policy.z_behaviour.copy_(self.actor.z)
+            self._reset_env(self.gate_duel_seeds[len(self.gate_duel_reference_returns) % k])
+            return
+        self.gate_candidate_returns.append(episode_return)
+        if len(self.gate_candidate_returns) < k:
+            self._reset_env(self.gate_duel_seeds[len(self.gate_candidate_returns)])
+            return
+        groups = [np.asarray(self.gate_duel_reference_returns), np.asarray(self.gate_candidate_returns)]
+        reference, candidate_return = (float(group.mean()) for group in groups)
+        for group in groups:
+            if np.isfinite(group).all():
+                self.gate_return_ss += float(((group - group.mean()) ** 2).sum())
+                self.gate_return_dof += k - 1
+        self.gate_reference, self.gate_reference_episodes = reference, k
+        if math.isfinite(reference) and self._gate_accepts(candidate_return):
+            with th.no_grad():
+                self.policy.z_deployed.copy_(self.policy.z_behaviour)
+            self.gate_deployments += 1
+        self._start_duel()
 
     def _gate_accepts(self, candidate_return: float) -> bool:
         """:func:`return_gate_accepts` of a candidate's mean return against R_ref, asking with
