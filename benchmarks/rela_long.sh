@@ -15,11 +15,12 @@
 #                                        # episodes, the gate on all 19 tasks
 #   bash benchmarks/rela_long.sh gate-long   # the same 11 tasks past 20 episodes: 50 episodes, evaluated every 5,
 #                                        # seeds 0-1, in benchmarks/results/return_gate_long/
-#   bash benchmarks/rela_long.sh gate-variants   # two stricter gates, 50 episodes, evaluated every 5, where the gate
-#                                        # (3 episodes) fell or dipped below zero-shot (quadruped run and jump seed 1,
+#   bash benchmarks/rela_long.sh gate-variants   # three changes of the gate, 50 episodes, evaluated every 5, where
+#                                        # it (3 episodes) fell or dipped below zero-shot (quadruped run and jump seed 1,
 #                                        # walk seed 0) and two where it gained (walker walk seed 0, cheetah run seed 1):
-#                                        # 3 episodes with return_gate_margin=1, and 5 episodes (quadruped run seed 1),
-#                                        # in benchmarks/results/return_gate_variants/
+#                                        # return_gate_paired (duels from shared reset states), return_gate_margin=1,
+#                                        # and 5 episodes per candidate (quadruped run seed 1 only), in
+#                                        # benchmarks/results/return_gate_variants/
 #
 # A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
 # RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
@@ -67,15 +68,19 @@ for domain in pointmass_maze walker cheetah quadruped; do
       --eval-every 5 --set return_gate=true --set return_gate_episodes=3 --out benchmarks/results/return_gate_long/$domain "$@"
   elif [ "$stage" = gate-variants ]; then
     gate="$base --algos rela --episodes 50 --eval-every 5 --set return_gate=true --out benchmarks/results/return_gate_variants/$domain"
-    margin="$gate --set return_gate_episodes=3 --set return_gate_margin=1.0"
-    case $domain in
-      quadruped)
-        python benchmarks/adaptation.py $margin --tasks run,jump --seeds 1 --seed-offset 1 "$@"
-        python benchmarks/adaptation.py $margin --tasks walk --seeds 1 "$@"
-        python benchmarks/adaptation.py $gate --set return_gate_episodes=5 --tasks run --seeds 1 --seed-offset 1 "$@" ;;
-      walker) python benchmarks/adaptation.py $margin --tasks walk --seeds 1 "$@" ;;
-      cheetah) python benchmarks/adaptation.py $margin --tasks run --seeds 1 --seed-offset 1 "$@" ;;
-    esac
+    for variant in "--set return_gate_paired=true" "--set return_gate_margin=1.0"; do
+      v="$gate --set return_gate_episodes=3 $variant"
+      case $domain in
+        quadruped)
+          python benchmarks/adaptation.py $v --tasks run,jump --seeds 1 --seed-offset 1 "$@"
+          python benchmarks/adaptation.py $v --tasks walk --seeds 1 "$@" ;;
+        walker) python benchmarks/adaptation.py $v --tasks walk --seeds 1 "$@" ;;
+        cheetah) python benchmarks/adaptation.py $v --tasks run --seeds 1 --seed-offset 1 "$@" ;;
+      esac
+    done
+    if [ "$domain" = quadruped ]; then
+      python benchmarks/adaptation.py $gate --set return_gate_episodes=5 --tasks run --seeds 1 --seed-offset 1 "$@"
+    fi
   else
     echo "rela_long.sh: unknown stage $stage (sweep, long, gate, gate-long or gate-variants)" >&2
     exit 2
