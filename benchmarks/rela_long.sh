@@ -18,8 +18,9 @@
 #   bash benchmarks/rela_long.sh gate-variants   # three changes of the gate, 50 episodes, evaluated every 5, where
 #                                        # it (3 episodes) fell or dipped below zero-shot (quadruped run and jump seed 1,
 #                                        # walk seed 0) and two where it gained (walker walk seed 0, cheetah run seed 1):
-#                                        # return_gate_paired (duels from shared reset states), return_gate_margin=1,
-#                                        # and 5 episodes per candidate (quadruped run seed 1 only), in
+#                                        # return_gate_paired (duels from shared reset states; also pointmass
+#                                        # reach_top_left and loop seed 0), return_gate_margin=1, and 5 episodes per
+#                                        # candidate (quadruped run seed 1 only), in
 #                                        # benchmarks/results/return_gate_variants/
 #
 # A domain's sweep winner goes to the long runs as RELA_SET_<domain>, e.g.
@@ -80,6 +81,9 @@ for domain in pointmass_maze walker cheetah quadruped; do
     done
     if [ "$domain" = quadruped ]; then
       python benchmarks/adaptation.py $gate --set return_gate_episodes=5 --tasks run --seeds 1 --seed-offset 1 "$@"
+    elif [ "$domain" = pointmass_maze ]; then
+      python benchmarks/adaptation.py $gate --set return_gate_episodes=3 --set return_gate_paired=true \
+        --tasks reach_top_left,loop --seeds 1 "$@"
     fi
   else
     echo "rela_long.sh: unknown stage $stage (sweep, long, gate, gate-long or gate-variants)" >&2
@@ -94,4 +98,7 @@ elif [ "$stage" = gate ] || [ "$stage" = gate-long ]; then
     --algos "rela[return_gate=True,return_gate_episodes=3]" --budget 20 --out benchmarks/results/return_gate/summary.md
   python benchmarks/adaptation_report.py benchmarks/results/{return_gate_long,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
     --algos "rela[return_gate=True,return_gate_episodes=3]" --out benchmarks/results/return_gate_long/summary.md
+elif [ "$stage" = gate-variants ]; then
+  python benchmarks/adaptation_report.py benchmarks/results/return_gate_variants/{pointmass_maze,walker,cheetah,quadruped} \
+    --out benchmarks/results/return_gate_variants/summary.md
 fi
