@@ -18,8 +18,8 @@
 #   bash benchmarks/rela_long.sh gate-variants   # three changes of the gate, 50 episodes, evaluated every 5, where
 #                                        # it (3 episodes) fell or dipped below zero-shot (quadruped run and jump seed 1,
 #                                        # walk seed 0) and two where it gained (walker walk seed 0, cheetah run seed 1):
-#                                        # return_gate_paired (duels from shared reset states; also pointmass
-#                                        # reach_top_left and loop seed 0), return_gate_margin=1, and 5 episodes per
+#                                        # return_gate_paired (duels from shared reset states; also quadruped run and
+#                                        # pointmass reach_top_left and loop, seed 0), return_gate_margin=1, 5 episodes per
 #                                        # candidate (quadruped run seed 1 only), in
 #                                        # benchmarks/results/return_gate_variants/
 #
@@ -81,6 +81,7 @@ for domain in pointmass_maze walker cheetah quadruped; do
     done
     if [ "$domain" = quadruped ]; then
       python benchmarks/adaptation.py $gate --set return_gate_episodes=5 --tasks run --seeds 1 --seed-offset 1 "$@"
+      python benchmarks/adaptation.py $gate --set return_gate_episodes=3 --set return_gate_paired=true --tasks run --seeds 1 "$@"
     elif [ "$domain" = pointmass_maze ]; then
       python benchmarks/adaptation.py $gate --set return_gate_episodes=3 --set return_gate_paired=true \
         --tasks reach_top_left,loop --seeds 1 "$@"
