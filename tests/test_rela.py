@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -544,7 +545,7 @@ def replay_gate(
     each latent around its mean. The gate's state at the first step: ``deployed``, ``reference``, ``count`` (the
     episodes averaged into it), ``candidate_returns``, and the sum of squares ``squares`` and degrees of freedom ``dof``
     of the returns before (the returned ``squares`` adds those of the returns since)."""
-    deployments = rejections = 0
+    deployments = rejections = by_margin = 0
     episode: list[dict] = []
     candidate_returns = list(candidate_returns)
     groups: list[list[float]] = [[]]  # each latent's finite returns; the last-but-open one is the deployed latent's
@@ -553,8 +554,11 @@ def replay_gate(
     def sum_squares() -> float:
         return squares + sum(float(((np.array(g) - np.mean(g)) ** 2).sum()) for g in groups if g)
 
+    def degrees() -> int:
+        return dof + sum(max(len(g) - 1, 0) for g in groups)
+
     def sigma() -> float:
-        return math.sqrt(sum_squares() / (dof + sum(max(len(g) - 1, 0) for g in groups)))
+        return math.sqrt(sum_squares() / degrees())
 
     expected_behaviour = steps[0]["behaviour"]
     for step in steps:
@@ -577,6 +581,7 @@ def replay_gate(
             if tested and np.isfinite(candidate_returns).all():
                 groups.append(list(candidate_returns))
             gain = margin * sigma() * math.sqrt(1 / k + 1 / count) if tested and margin > 0 else 0.0
+            by_margin += int(tested and reference <= np.mean(candidate_returns) < reference + gain)
             if tested and np.mean(candidate_returns) >= reference + gain:
                 deployed, reference, count = expected_behaviour, float(np.mean(candidate_returns)), k
                 deployed_group = groups[-1]
@@ -594,6 +599,8 @@ def replay_gate(
         deployments=deployments,
         rejections=rejections,
         squares=sum_squares(),
+        dof=degrees(),
+        by_margin=by_margin,
     )
 
 
@@ -626,6 +633,8 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
     replay = replay_gate(steps, episodes, torch.as_tensor(model.z_r), None, 0, [], margin)
     assert replay["deployments"] > 0 and replay["rejections"] > 0
     assert model.gate_return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
+    assert model.gate_return_dof == replay["dof"]
+    assert (replay["by_margin"] > 0) == (margin > 0)  # the margin rejects some candidate the plain gate deploys
     assert model.gate_reference_episodes >= episodes and model.gate_deployments == replay["deployments"]
     assert model.gate_reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
     np.testing.assert_array_equal(model.z, replay["deployed"].numpy())
@@ -685,8 +694,36 @@ def test_return_gate_paired_duels_from_shared_reset_states(bfm):
         else:
             rejections += 1
     assert deployments > 0 and rejections > 0 and model.gate_deployments == deployments
+    assert model.gate_reference == pytest.approx(reference_return, abs=1e-4)  # the last duel's
     assert not np.allclose(starts[0], starts[1])  # each duel draws new reset seeds
     np.testing.assert_array_equal(model.z, deployed.numpy())
+
+
+@pytest.mark.parametrize("warm_start_steps, nan_steps", [(40, ()), (0, (5,))])
+def test_return_gate_paired_restarts_a_duel_without_a_candidate_or_a_finite_reference(bfm, warm_start_steps, nan_steps):
+    """A duel whose reference ends with the trained z still the deployed latent (a warm start of k episodes) or with a
+    non-finite return (a NaN reward) tests nothing: the deployed latent plays a new duel, from new starts."""
+    model = ReLA(
+        "BFMPolicy",
+        gated_env(nan_steps=nan_steps),
+        bfm=bfm,
+        learning_rate=0.05,
+        return_gate=True,
+        return_gate_episodes=2,
+        return_gate_paired=True,
+        warm_start_steps=warm_start_steps,
+        action_noise=noise(),
+        **FAST,
+    )
+    recorder = GateRecorder()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the NaN reward's warning
+        model.learn(20 * 4, callback=recorder)
+    episodes = episodes_of(recorder.steps)
+    z_r = torch.as_tensor(model.z_r)
+    assert all(torch.equal(step["behaviour"], z_r) for episode in episodes for step in episode)
+    assert not np.allclose(episodes[2][0]["obs"], episodes[0][0]["obs"])  # not the first duel's starts
+    assert model.gate_deployments == 0 and len(model.gate_duel_reference_returns) == 2  # the second duel's, played
 
 
 def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
@@ -773,6 +810,16 @@ def test_return_gate_bad_arguments(bfm):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_margin=1.0)
     with pytest.raises(ValueError, match="return_gate_paired.*set return_gate"):
         ReLA("BFMPolicy", ENV_ID, bfm=bfm, return_gate_paired=True)
+    with pytest.raises(ValueError, match="return_gate_margin=1.0 with return_gate_paired=True"):
+        ReLA(
+            "BFMPolicy",
+            ENV_ID,
+            bfm=bfm,
+            return_gate=True,
+            return_gate_episodes=2,
+            return_gate_margin=1.0,
+            return_gate_paired=True,
+        )
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 

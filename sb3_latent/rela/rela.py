@@ -226,8 +226,10 @@ class ReLA(BFMAdaptationMixin, TD3):
         that duel. The spread of returns across initial states (e.g. quadruped's orientation) then
         falls on both sides of the test alike, and R_ref is never a lucky candidate's old score.
         Twice the episodes per candidate. The gate reseeds the env after each training episode
-        (``VecEnv.seed`` and a reset: SB3's ``Monitor`` must allow early resets, its default); a
-        ``learn`` that resets the env, or one after ``load``, starts a new duel. Only with ``return_gate``.
+        (``VecEnv.seed`` and a reset: SB3's ``Monitor`` must allow early resets, its default; a
+        ``VecNormalize`` counts both resets' observations); a ``learn`` that resets the env (the
+        first, ``reset_num_timesteps=True``, or the first after ``load``, whose ``force_reset``
+        is True by default) starts a new duel. Only with ``return_gate``, without ``return_gate_margin``.
     :param z_acceptance_tol: the largest drop of V accepted by ``z_acceptance`` (>= 0, in the
         critic's units, a discounted return; 0: none). V carries the rounding of the matmuls
         (bf16 under ``torch.set_float32_matmul_precision("medium")``), which can exceed the
@@ -442,6 +444,11 @@ class ReLA(BFMAdaptationMixin, TD3):
             )
         if return_gate_paired and not return_gate:
             raise ValueError("return_gate_paired=True makes each test of the return gate a duel: set return_gate too")
+        if return_gate_paired and return_gate_margin > 0:
+            raise ValueError(
+                f"return_gate_margin={return_gate_margin} with return_gate_paired=True: the margin's spread is that of "
+                "the returns across reset states, which a duel's shared starts leave out of the test; use one of them"
+            )
         if z_acceptance is not None and z_acceptance not in Z_ACCEPTANCE_MODES:
             raise ValueError(f"z_acceptance={z_acceptance!r}: expected one of {Z_ACCEPTANCE_MODES} or None")
         on_z = {
@@ -728,31 +735,33 @@ class ReLA(BFMAdaptationMixin, TD3):
 
     def _end_duel_episode(self, episode_return: float) -> None:
         """``return_gate_paired`` at the end of a training episode of return ``episode_return``:
-        the deployed latent's returns fill the duel's reference, then the candidate's; after the
-        candidate's last episode it is deployed iff :func:`return_gate_accepts` its mean against
-        the reference's (a non-finite one rejects), both groups feed the pooled spread if finite,
-        and a new duel starts. Otherwise the next episode starts from the duel's next seed.
+        the deployed latent's returns fill the duel's reference R_ref, then the candidate's; after
+        the candidate's last episode it is deployed iff :func:`return_gate_accepts` its mean against
+        R_ref, and a new duel starts. A new duel starts without a test too where the reference has
+        a non-finite return, or where the trained z is still the deployed latent once the reference
+        is played (no candidate: during a warm start). Otherwise the next episode starts from the
+        duel's next seed.
         """
         k = self.return_gate_episodes
         if len(self.gate_duel_reference_returns) < k:
             self.gate_duel_reference_returns.append(episode_return)
-            if len(self.gate_duel_reference_returns) == k:
-                with th.no_grad():
-                    self.policy.z_behaviour.copy_(self.actor.z)
-            self._reset_env(self.gate_duel_seeds[len(self.gate_duel_reference_returns) % k])
+            if len(self.gate_duel_reference_returns) < k:
+                self._reset_env(self.gate_duel_seeds[len(self.gate_duel_reference_returns)])
+                return
+            no_candidate = th.allclose(self.actor.z.detach(), self.policy.z_deployed, rtol=0.0, atol=1e-6)
+            if no_candidate or not np.isfinite(self.gate_duel_reference_returns).all():
+                self._start_duel()
+                return
+            with th.no_grad():
+                self.policy.z_behaviour.copy_(self.actor.z)
+            self._reset_env(self.gate_duel_seeds[0])
             return
         self.gate_candidate_returns.append(episode_return)
         if len(self.gate_candidate_returns) < k:
             self._reset_env(self.gate_duel_seeds[len(self.gate_candidate_returns)])
             return
-        groups = [np.asarray(self.gate_duel_reference_returns), np.asarray(self.gate_candidate_returns)]
-        reference, candidate_return = (float(group.mean()) for group in groups)
-        for group in groups:
-            if np.isfinite(group).all():
-                self.gate_return_ss += float(((group - group.mean()) ** 2).sum())
-                self.gate_return_dof += k - 1
-        self.gate_reference, self.gate_reference_episodes = reference, k
-        if math.isfinite(reference) and self._gate_accepts(candidate_return):
+        self.gate_reference, self.gate_reference_episodes = float(np.mean(self.gate_duel_reference_returns)), k
+        if return_gate_accepts(float(np.mean(self.gate_candidate_returns)), self.gate_reference):
             with th.no_grad():
                 self.policy.z_deployed.copy_(self.policy.z_behaviour)
             self.gate_deployments += 1
