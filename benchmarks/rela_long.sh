@@ -18,8 +18,9 @@
 #   bash benchmarks/rela_long.sh gate-variants   # three changes of the gate, 50 episodes, evaluated every 5, where
 #                                        # it (3 episodes) fell or dipped below zero-shot (quadruped run and jump seed 1,
 #                                        # walk seed 0) and two where it gained (walker walk seed 0, cheetah run seed 1):
-#                                        # return_gate_paired (duels from shared reset states; also quadruped run and
-#                                        # pointmass reach_top_left and loop, seed 0), return_gate_margin=1, 5 episodes per
+#                                        # return_gate_paired (duels from shared reset states; also seed 0 of quadruped
+#                                        # run, walker run, cheetah walk_backward, pointmass reach_top_left and loop),
+#                                        # return_gate_margin=1, 5 episodes per
 #                                        # candidate (quadruped run seed 1 only), in
 #                                        # benchmarks/results/return_gate_variants/
 #
@@ -82,9 +83,10 @@ for domain in pointmass_maze walker cheetah quadruped; do
     if [ "$domain" = quadruped ]; then
       python benchmarks/adaptation.py $gate --set return_gate_episodes=5 --tasks run --seeds 1 --seed-offset 1 "$@"
       python benchmarks/adaptation.py $gate --set return_gate_episodes=3 --set return_gate_paired=true --tasks run --seeds 1 "$@"
-    elif [ "$domain" = pointmass_maze ]; then
+    else
+      declare -A paired_tasks=([pointmass_maze]=reach_top_left,loop [walker]=run [cheetah]=walk_backward)
       python benchmarks/adaptation.py $gate --set return_gate_episodes=3 --set return_gate_paired=true \
-        --tasks reach_top_left,loop --seeds 1 "$@"
+        --tasks "${paired_tasks[$domain]}" --seeds 1 "$@"
     fi
   else
     echo "rela_long.sh: unknown stage $stage (sweep, long, gate, gate-long or gate-variants)" >&2
