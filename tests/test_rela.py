@@ -503,6 +503,12 @@ def gated_env(nan_steps: tuple[int, ...] = ()) -> gym.Env:
     return XReward(gym.make(ENV_ID, max_episode_steps=20), nan_steps)
 
 
+def gated_model(bfm: FBModel, nan_steps: tuple[int, ...] = (), **kwargs) -> ReLA:
+    """ReLA with the return gate on :func:`gated_env`; ``kwargs`` add to or replace the gate's arguments."""
+    kwargs = {"learning_rate": 0.05, "return_gate": True, **FAST, **kwargs}
+    return ReLA("BFMPolicy", gated_env(nan_steps), bfm=bfm, **kwargs)
+
+
 class GateRecorder(BaseCallback):
     """At every step: the observation acted on and the action, the latent that acted, the deployed and the trained
     latents, the reward and the episode's end."""
@@ -610,17 +616,7 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
     deployed latent -- what predict(deterministic=True) and model.z give -- follows the gate's rule, replayed here from
     the recorded returns; the warm start's episodes (z_r) average into z_r's reference. With a margin, a candidate
     needs a gain of margin standard errors of the returns' pooled spread."""
-    model = ReLA(
-        "BFMPolicy",
-        gated_env(),
-        bfm=bfm,
-        learning_rate=0.05,
-        return_gate=True,
-        return_gate_episodes=episodes,
-        return_gate_margin=margin,
-        warm_start_steps=40,
-        **FAST,
-    )
+    model = gated_model(bfm, return_gate_episodes=episodes, return_gate_margin=margin, warm_start_steps=40)
     recorder = GateRecorder()
     model.learn(400 * episodes, callback=recorder)
     steps = recorder.steps
@@ -661,17 +657,7 @@ def test_return_gate_paired_duels_from_shared_reset_states(bfm):
     at the end of the deployed latent's), the candidate's j-th episode starting where the deployed latent's j-th did,
     each duel from new starts; the candidate is deployed iff its mean return reaches the deployed latent's in the duel."""
     k = 2
-    model = ReLA(
-        "BFMPolicy",
-        gated_env(),
-        bfm=bfm,
-        learning_rate=0.05,
-        return_gate=True,
-        return_gate_episodes=k,
-        return_gate_paired=True,
-        action_noise=noise(),
-        **FAST,
-    )
+    model = gated_model(bfm, return_gate_episodes=k, return_gate_paired=True, action_noise=noise())
     recorder = GateRecorder()
     model.learn(20 * 2 * k * 12, callback=recorder)
     episodes = episodes_of(recorder.steps)
@@ -703,17 +689,13 @@ def test_return_gate_paired_duels_from_shared_reset_states(bfm):
 def test_return_gate_paired_restarts_a_duel_without_a_candidate_or_a_finite_reference(bfm, warm_start_steps, nan_steps):
     """A duel whose reference ends with the trained z still the deployed latent (a warm start of k episodes) or with a
     non-finite return (a NaN reward) tests nothing: the deployed latent plays a new duel, from new starts."""
-    model = ReLA(
-        "BFMPolicy",
-        gated_env(nan_steps=nan_steps),
-        bfm=bfm,
-        learning_rate=0.05,
-        return_gate=True,
+    model = gated_model(
+        bfm,
+        nan_steps=nan_steps,
         return_gate_episodes=2,
         return_gate_paired=True,
         warm_start_steps=warm_start_steps,
         action_noise=noise(),
-        **FAST,
     )
     recorder = GateRecorder()
     with warnings.catch_warnings():
@@ -729,8 +711,8 @@ def test_return_gate_paired_restarts_a_duel_without_a_candidate_or_a_finite_refe
 def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
     """Saved mid-duel, a loaded model keeps its deployed latent and counts, and its next learn starts a new duel:
     the deployed latent plays first, from new seeds."""
-    kwargs = dict(return_gate=True, return_gate_episodes=2, return_gate_paired=True, action_noise=noise())
-    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, learning_rate=0.05, **kwargs, **FAST)
+    kwargs = dict(return_gate_episodes=2, return_gate_paired=True, action_noise=noise())
+    model = gated_model(bfm, **kwargs)
     model.learn(20 * 7 + 7)  # in the second duel, after its candidate's first episode
     assert len(model.gate_duel_reference_returns) == 2 and len(model.gate_candidate_returns) == 1
     model.save(tmp_path / "rela.zip")
@@ -746,7 +728,7 @@ def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
 
 def test_return_gate_waits_for_a_finite_reference(bfm):
     """A NaN reward in the first episode gives z_r no reference: z_r plays again (no candidate could be judged)."""
-    model = ReLA("BFMPolicy", gated_env(nan_steps=(5,)), bfm=bfm, learning_rate=0.05, return_gate=True, **FAST)
+    model = gated_model(bfm, nan_steps=(5,))
     recorder = GateRecorder()
     with pytest.warns(UserWarning, match="non-finite"):
         model.learn(200, callback=recorder)
@@ -759,17 +741,7 @@ def test_return_gate_waits_for_a_finite_reference(bfm):
 def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
     """Saved mid-episode and loaded, the gate goes on from its saved state: the interrupted episode's candidate plays
     a new episode, judged against the saved reference."""
-    model = ReLA(
-        "BFMPolicy",
-        gated_env(),
-        bfm=bfm,
-        learning_rate=0.05,
-        return_gate=True,
-        return_gate_episodes=2,
-        return_gate_margin=0.5,
-        action_noise=noise(),
-        **FAST,
-    )
+    model = gated_model(bfm, return_gate_episodes=2, return_gate_margin=0.5, action_noise=noise())
     model.learn(230)
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
