@@ -37,6 +37,11 @@ def test_righting_counts_only_episodes_that_start_down_and_get_up(righting):
     assert stats["starts_down"] == 0.5
     assert stats["righted"] == 0.5
     assert stats["upright_share"] == pytest.approx(6 / 12)
+    assert stats["kept_upright"] == pytest.approx(5 / 6)  # the two episodes that do not start down
+
+
+def test_kept_upright_is_undefined_when_every_episode_starts_down(righting):
+    assert np.isnan(righting.righting_stats([np.array([-1.0, 0.95])])["kept_upright"])
 
 
 def test_cli_on_a_dataset_and_random_actions(righting, tmp_path):
@@ -61,3 +66,4 @@ def test_cli_on_a_dataset_and_random_actions(righting, tmp_path):
     righting.main(["--data", str(tmp_path / "quadruped" / "random" / "buffer"), "--out", str(out)])
     rows = [line for line in out.read_text().splitlines() if line.startswith("| dataset")]
     assert len(rows) == 1 and "| 2 |" in rows[0]
+    assert len(rows[0].split("|")) == 8  # source, episodes and four shares
