@@ -10,6 +10,8 @@
 #                                        # return gate (1 and 3 episodes per candidate), LoLA at the same env-step
 #                                        # budget (its zoo learning rate 0.15 and the paper's 0.05), and TD3(I) on
 #                                        # one task per domain, one seed
+#   bash benchmarks/rela_long.sh long-100   # plain ReLA (each domain's settings) on the long runs' tasks and seeds
+#                                        # to 100 episodes, evaluated every 5, in benchmarks/results/rela_long_100/
 #   bash benchmarks/rela_long.sh gate    # the return gate (3 episodes per candidate) on the other 11 of the 19 tasks,
 #                                        # 20 episodes, evaluated every 5, seed 0: with the long runs' first 20
 #                                        # episodes, the gate on all 19 tasks
@@ -28,7 +30,7 @@
 # RELA_SET_walker="--set gradient_steps=4 --set policy_delay=1" (default: the zoo's UTD 1, delay 1);
 # benchmarks/rank_sweep.py ranks a sweep folder's variants. UTD 8 is left out: it costs 8x per env step.
 set -euo pipefail
-stage=${1:?usage: rela_long.sh sweep|long|gate|gate-long|gate-variants [adaptation.py arguments]}
+stage=${1:?usage: rela_long.sh sweep|long|long-100|gate|gate-long|gate-variants [adaptation.py arguments]}
 shift
 mp="--matmul-precision medium"
 declare -A sweep_task=([pointmass_maze]=reach_top_left [walker]=walk [cheetah]=walk_backward [quadruped]=stand)
@@ -62,6 +64,10 @@ for domain in pointmass_maze walker cheetah quadruped; do
     python benchmarks/adaptation.py $long --algos lola --tasks "${long_tasks[$domain]}" --seeds 2 \
       --set learning_rate=0.05 "$@"
     python benchmarks/adaptation.py $long --algos td3_init --tasks "${td3_task[$domain]}" --seeds 1 "$@"
+  elif [ "$stage" = long-100 ]; then
+    var=RELA_SET_$domain
+    python benchmarks/adaptation.py $base --algos rela --tasks "${long_tasks[$domain]}" --seeds 2 --episodes 100 \
+      --eval-every 5 ${!var:-} --out benchmarks/results/rela_long_100/$domain "$@"
   elif [ "$stage" = gate ]; then
     python benchmarks/adaptation.py $base --algos rela --tasks "${gate_tasks[$domain]}" --seeds 1 --episodes 20 \
       --eval-every 5 --set return_gate=true --set return_gate_episodes=3 --out benchmarks/results/return_gate/$domain "$@"
@@ -89,13 +95,16 @@ for domain in pointmass_maze walker cheetah quadruped; do
         --tasks "${paired_tasks[$domain]}" --seeds 1 "$@"
     fi
   else
-    echo "rela_long.sh: unknown stage $stage (sweep, long, gate, gate-long or gate-variants)" >&2
+    echo "rela_long.sh: unknown stage $stage (sweep, long, long-100, gate, gate-long or gate-variants)" >&2
     exit 2
   fi
 done
 if [ "$stage" = long ]; then
   python benchmarks/adaptation_report.py benchmarks/results/rela_long/{pointmass_maze,walker,cheetah,quadruped} \
     --out benchmarks/results/rela_long/summary.md
+elif [ "$stage" = long-100 ]; then
+  python benchmarks/adaptation_report.py benchmarks/results/rela_long_100/{pointmass_maze,walker,cheetah,quadruped} \
+    --out benchmarks/results/rela_long_100/summary.md
 elif [ "$stage" = gate ] || [ "$stage" = gate-long ]; then
   python benchmarks/adaptation_report.py benchmarks/results/{return_gate,return_gate_long,rela_long}/{pointmass_maze,walker,cheetah,quadruped} \
     --algos "rela[return_gate=True,return_gate_episodes=3]" --budget 20 --out benchmarks/results/return_gate/summary.md
