@@ -264,9 +264,9 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
         train(dataset, tmp_path / "short", 20, "--init-from", str(parent / "checkpoint"))
     with pytest.raises(SystemExit, match="is a run folder, not its checkpoint"):
         train(dataset, tmp_path / "from_run", 40, "--init-from", str(parent))
-    export_model(parent / "checkpoint", tmp_path / "frozen")
-    with pytest.raises(SystemExit, match="--init-from: .*frozen has no trainer state"):
-        train(dataset, tmp_path / "from_export", 40, "--init-from", str(tmp_path / "frozen"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="--init-from: .*empty holds no model"):
+        train(dataset, tmp_path / "from_empty", 40, "--init-from", str(tmp_path / "empty"))
     with pytest.raises(SystemExit, match="is a model's checkpoint folder"):
         train(dataset, parent / "checkpoint", 40, "--init-from", str(parent / "checkpoint"))
     with pytest.raises(SystemExit, match="is a model's checkpoint folder"):
@@ -290,6 +290,73 @@ def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     commands = (killed / "command.txt").read_text().splitlines()
     assert [line.startswith("# initialised from") for line in commands] == [True, False, True, False]
     assert load_bfm(killed / "checkpoint").config.discount == 0.998
+
+
+def test_init_from_an_export_continues_its_training(dataset, tmp_path):
+    """--init-from an exported model (no trainer state): 0 updates export the same model (weights,
+    whitening, inference buffer, so the same z_r and actions) with its lineage; a few updates
+    stay finite and move the weights from fresh optimisers; the lineage counts every run and
+    its commands through a resume; a bad lineage in config.json is named."""
+    import argparse
+
+    from sb3_latent.bfm.buffer import OfflineReplay
+    from sb3_latent.bfm.train import _continue, load_dataset
+    from sb3_latent.bfm.zero_shot import infer_task_z
+
+    train(dataset, tmp_path / "parent", 20)
+    frozen = export_model(tmp_path / "parent" / "checkpoint", tmp_path / "frozen", inference_buffer_size=60)
+    original = load_bfm(frozen)
+    assert original.lineage["updates"] == 20 and original.lineage["runs"][0]["updates_before"] == 0
+    data_command = "python -m sb3_latent.data.collect --domain pointmass_maze --explorer hold"
+
+    train(dataset, tmp_path / "zero", 20, "--init-from", str(frozen), "--data-command", data_command)
+    same = load_bfm(tmp_path / "zero" / "checkpoint")
+    for key, value in original.state_dict().items():
+        assert torch.equal(same.state_dict()[key], value), key
+    assert len(same.inference_buffer) == 60
+    task = "sb3_latent/pointmass_maze-reach_top_left-v0"
+    z = infer_task_z(original, task)
+    assert torch.equal(infer_task_z(same, task), z)
+    obs = original.inference_buffer.observation[:16]
+    assert torch.equal(same.act(obs, z), original.act(obs, z))
+    runs = same.lineage["runs"]
+    assert same.lineage["updates"] == 20 and [(r["updates_before"], r["updates_after"]) for r in runs] == [(0, 20), (20, 20)]
+    assert runs[1]["data_command"] == data_command and runs[1]["init_from"] == str(frozen)
+
+    # What a continuation starts from: the export's weights everywhere, no optimiser state.
+    data = load_dataset([str(dataset)], None, "pointmass_maze")
+    replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
+    args = argparse.Namespace(domain="pointmass_maze", seed=0, compile=False, precision="fp32", device="cpu", steps=30)
+    _, trainer = _continue(FBModel, FBTrainer, frozen, original, original.config, args, replay)
+    assert trainer.num_updates == 20 and not trainer.fb_optimizer.state and not trainer.actor_optimizer.state
+    for online, target in (
+        (trainer.model.forward_net, trainer.target_forward),
+        (trainer.model.backward_net, trainer.target_backward),
+    ):
+        assert all(torch.equal(a, b) for a, b in zip(online.state_dict().values(), target.state_dict().values(), strict=True))
+    assert all(torch.equal(trainer.ema_model.state_dict()[k], v) for k, v in original.state_dict().items())
+
+    out = tmp_path / "more"
+    train(dataset, out, 30, "--init-from", str(frozen), "--data-command", data_command)
+    moved = load_bfm(out / "checkpoint")
+    assert all(torch.isfinite(v).all() for v in moved.state_dict().values())
+    assert not any(torch.equal(moved.actor.state_dict()[k], v) for k, v in original.actor.state_dict().items())
+    assert not torch.equal(moved.backward_cov_inv, original.backward_cov_inv)  # re-estimated once the weights moved
+    train(dataset, out, 40, "--init-from", str(frozen), "--data-command", data_command, "--resume")
+    lineage = load_bfm(out / "checkpoint").lineage
+    assert lineage["updates"] == 40 and [(r["updates_before"], r["updates_after"]) for r in lineage["runs"]] == [
+        (0, 20),
+        (20, 40),
+    ]
+    assert len(lineage["runs"][1]["commands"]) == 2 and lineage["runs"][1]["commands"][1].endswith("--resume")
+
+    with pytest.raises(SystemExit, match="a model of domain 'walker'; --domain is 'pointmass_maze'"):
+        train(dataset, tmp_path / "walker", 10**6, "--init-from", "walker_fb")  # a shipped model, by name
+    config = json.loads((frozen / "config.json").read_text())
+    config["lineage"]["updates"] = 7
+    (frozen / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match="'lineage.updates' is 7, but its last run ends at 20"):
+        load_bfm(frozen)
 
 
 def test_a_fresh_restart_keeps_the_killed_attempt(dataset, tmp_path):

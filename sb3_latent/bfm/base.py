@@ -75,6 +75,11 @@ class BaseBFM(nn.Module, abc.ABC):
     :param config: the model's config dataclass.
     :param domain: the task domain the model was trained on (checked against envs), if known.
     :param preset: name of the preset the config came from, for the record.
+
+    ``lineage`` is the training record a checkpoint carries in ``config.json`` (``None`` if it has
+    none): ``{"updates": cumulative gradient updates, "runs": [...]}``, one entry per training run
+    that led to these weights (``updates_before``, ``updates_after``, ``commands``,
+    ``data_command``, ``init_from``, ``wall_s``), oldest first.
     """
 
     kind: ClassVar[str]
@@ -88,6 +93,7 @@ class BaseBFM(nn.Module, abc.ABC):
         self.domain = domain
         self.preset = preset
         self.inference_buffer: InferenceBuffer | None = None
+        self.lineage: dict[str, Any] | None = None
         # A zero-size buffer that follows .to(): the device is read at every call that turns an
         # input into a tensor, and next(self.parameters()) walks the module tree each time.
         # Not persistent, so neither checkpoints nor state_dict see it.
@@ -235,6 +241,7 @@ class BaseBFM(nn.Module, abc.ABC):
             "action_dim": self.action_dim,
             "z_dim": self.z_dim,
             "config": dataclasses.asdict(self.config),
+            **({"lineage": self.lineage} if self.lineage is not None else {}),
         }
 
     def save(self, path: str | os.PathLike, extra_files: dict[str, dict[str, torch.Tensor]] | None = None) -> None:

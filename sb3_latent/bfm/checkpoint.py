@@ -268,7 +268,35 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
             )
     if config["kind"] not in _MODEL_KINDS:
         raise CheckpointError(f"{config_path}: field 'kind' is {config['kind']!r}, expected one of {sorted(_MODEL_KINDS)}")
+    if "lineage" in config:
+        check_lineage(config["lineage"], str(config_path))
     return config
+
+
+def check_lineage(lineage: Any, where: str) -> None:
+    """Raise a :class:`CheckpointError` naming ``where`` unless ``lineage`` is a training record
+    (:attr:`~sb3_latent.bfm.base.BaseBFM.lineage`): a cumulative update count and runs whose
+    update counts follow each other up to it."""
+
+    def count(value: Any) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+    if not isinstance(lineage, dict) or not count(lineage.get("updates")) or not isinstance(lineage.get("runs"), list):
+        raise CheckpointError(f"{where}: field 'lineage' is {lineage!r}, expected {{'updates': int >= 0, 'runs': [...]}}")
+    before = 0
+    for index, run in enumerate(lineage["runs"]):
+        if not isinstance(run, dict) or not count(run.get("updates_before")) or not count(run.get("updates_after")):
+            raise CheckpointError(f"{where}: field 'lineage.runs[{index}]' lacks integer updates_before/updates_after")
+        if not isinstance(run.get("commands"), list) or not all(isinstance(c, str) for c in run["commands"]):
+            raise CheckpointError(f"{where}: field 'lineage.runs[{index}].commands' is not a list of strings")
+        if not before <= run["updates_before"] <= run["updates_after"]:
+            raise CheckpointError(
+                f"{where}: field 'lineage.runs[{index}]' goes from {run['updates_before']} to {run['updates_after']} "
+                f"updates after a run that ended at {before}"
+            )
+        before = run["updates_after"]
+    if before != lineage["updates"]:
+        raise CheckpointError(f"{where}: field 'lineage.updates' is {lineage['updates']}, but its last run ends at {before}")
 
 
 def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expected_kind: str | None = None) -> BaseBFM:
@@ -308,6 +336,7 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     model = cls(
         config["obs_dim"], config["action_dim"], model_config, domain=config.get("domain"), preset=config.get("preset")
     )
+    model.lineage = config.get("lineage")
     weights = read_safetensors(path / WEIGHTS_FILE, torch_tensors=True)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(weights))

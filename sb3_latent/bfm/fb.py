@@ -310,6 +310,6 @@ class FBTrainer(BaseTrainer):
 
     def export_model(self) -> FBModel:
         model = super().export_model()
-        if model.inference_buffer is not None:
+        if model.inference_buffer is not None and self.loaded_from_export_at != self.num_updates:
             model.update_whitening(model.inference_buffer.next_observation)
         return model

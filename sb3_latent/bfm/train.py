@@ -21,11 +21,21 @@ learning rates, ...): a curriculum on a trained model, e.g. a longer horizon onc
 spread through nearby states. The update count goes on from the checkpoint's, so ``--steps``
 is the total; a changed architecture field is refused. To continue such a run after a kill,
 repeat its command with ``--resume``.
+
+``--init-from walker_fb`` (a shipped model's name, or any exported model folder) continues the
+training of an exported model, which holds no trainer state: its weights become the online,
+target and averaged networks, its inference buffer and whitening come with them (so a
+continuation of 0 updates, ``--steps`` equal to the model's update count, exports the same
+model), and the optimisers and the random state start fresh. Every checkpoint records its
+lineage in ``config.json``: the cumulative update count and, for each run that led to it, its
+update range, its commands, its training wall time and the command that made its data
+(``--data-command``).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import dataclasses
 import json
@@ -42,9 +52,17 @@ from tqdm import tqdm
 
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.buffer import OfflineReplay
-from sb3_latent.bfm.checkpoint import CheckpointError, InferenceBuffer, load_bfm, read_safetensors, recover_interrupted_save
+from sb3_latent.bfm.checkpoint import (
+    CONFIG_FILE,
+    CheckpointError,
+    InferenceBuffer,
+    load_bfm,
+    read_safetensors,
+    recover_interrupted_save,
+)
 from sb3_latent.bfm.fb import FBModel, FBTrainer
 from sb3_latent.bfm.hilp import HILPModel, HILPTrainer
+from sb3_latent.bfm.pretrained import bfm_folder
 from sb3_latent.bfm.psm import PSMModel, PSMTrainer
 from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer, NonFiniteTrainingError
 from sb3_latent.bfm.zero_shot import evaluate_latents, infer_task_z
@@ -102,8 +120,14 @@ def build_parser() -> ArgumentParser:
         default=None,
         metavar="CHECKPOINT",
         help="start from another run's checkpoint (weights, targets, optimisers, random state, update count) with the --set "
-        "changes; "
-        "with --resume it is only read while OUT has no checkpoint yet",
+        "changes, or continue an exported model (a folder or a shipped name, e.g. walker_fb: weights only, fresh "
+        "optimisers); with --resume it is only read while OUT has no checkpoint yet",
+    )
+    parser.add_argument(
+        "--data-command",
+        default=None,
+        metavar="COMMAND",
+        help="the command that made --dataset, recorded in the checkpoints' lineage",
     )
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override a config field"
@@ -227,6 +251,60 @@ def _restore(
     return model, trainer
 
 
+def _continue(
+    model_cls: type[BaseBFM],
+    trainer_cls: type[BaseTrainer],
+    source: Path,
+    exported: BaseBFM,
+    config: Any,
+    args: argparse.Namespace,
+    replay: OfflineReplay,
+) -> tuple[BaseBFM, BaseTrainer]:
+    """A model built with ``config`` holding the exported model's weights and buffers, and a
+    fresh trainer for it (targets and weight average copied from those weights, new optimisers)
+    whose update count goes on from the export's lineage."""
+    if exported.obs_dim != replay.obs_dim or exported.action_dim != replay.action_dim:
+        raise SystemExit(f"{source}: obs/action dims {exported.obs_dim}/{exported.action_dim} do not match the dataset's")
+    model = model_cls(exported.obs_dim, exported.action_dim, config, domain=args.domain, preset=exported.preset)
+    model.load_state_dict(exported.state_dict())
+    model = model.to(args.device)
+    trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
+    if exported.lineage is None:
+        tqdm.write(f"--init-from {source}: its config.json records no update count; counting from 0")
+    trainer.num_updates = trainer.loaded_from_export_at = exported.lineage["updates"] if exported.lineage else 0
+    if args.steps < trainer.num_updates:
+        raise SystemExit(f"--steps {args.steps} is the total update count, and {source} already has {trainer.num_updates}")
+    tqdm.write(
+        f"continuing {source} from {trainer.num_updates} updates: weights, target and averaged networks from the export; "
+        "the optimisers and the random state start fresh"
+    )
+    return model, trainer
+
+
+def _lineage(
+    previous: dict[str, Any] | None, updates: int, command: str, data_command: str | None, init_from: str | None
+) -> dict[str, Any]:
+    """The lineage a run's checkpoints record (:attr:`~sb3_latent.bfm.base.BaseBFM.lineage`): a
+    resume (``previous`` given, ``init_from`` ``None``) adds its command to the last run; a
+    fork or continuation adds a run starting at ``updates``; a new run starts the record."""
+    if previous is not None and init_from is None:
+        lineage = copy.deepcopy(previous)
+        lineage["runs"][-1]["commands"].append(command)
+        return lineage
+    runs = copy.deepcopy(previous["runs"]) if previous is not None else []
+    runs.append(
+        {
+            "updates_before": updates,
+            "updates_after": updates,
+            "commands": [command],
+            "data_command": data_command,
+            "init_from": init_from,
+            "wall_s": 0.0,
+        }
+    )
+    return {"updates": updates, "runs": runs}
+
+
 def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the CLI's checks, in the order they run)
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
     from sb3_latent.envs import TASKS, env_id
@@ -250,17 +328,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
             f"--init-from {args.init_from} is OUT's own checkpoint: --resume alone continues it; give a fork another --out"
         )
     # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
-    init_from = Path(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
-    if init_from is not None and not (init_from / TRAINER_FILE).is_file():
+    init_from = bfm_folder(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
+    # An exported model (no trainer state) is continued from its weights; a run's checkpoint is forked.
+    continuation = init_from is not None and not (init_from / TRAINER_FILE).is_file()
+    if continuation and ((init_from / "checkpoint" / TRAINER_FILE).is_file() or not (init_from / CONFIG_FILE).is_file()):
         if (init_from / "checkpoint" / TRAINER_FILE).is_file():
             what = f"is a run folder, not its checkpoint: pass {init_from / 'checkpoint'}"
         elif init_from.exists():
-            what = (
-                "has no trainer state (an exported model holds no optimiser or target state); "
-                "give a run's checkpoint folder (RUN/checkpoint)"
-            )
+            what = "holds no model (no config.json): give a run's checkpoint folder, an exported model or a shipped name"
         else:
-            what = "does not exist; give a run's checkpoint folder (RUN/checkpoint)"
+            what = "does not exist; give a run's checkpoint folder (RUN/checkpoint), an exported model or a shipped name"
         raise SystemExit(f"--init-from: {init_from} {what}")
     # The run writes command.txt and config.json into OUT: never into a model's own folder.
     if (out / "model.safetensors").exists() or (
@@ -325,6 +402,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
             exported = load_bfm(init_from, expected_kind=model_cls.kind)
         except CheckpointError as error:
             raise SystemExit(f"--init-from: {error}") from error
+        if exported.domain is not None and exported.domain != args.domain:
+            raise SystemExit(f"--init-from {init_from}: a model of domain {exported.domain!r}; --domain is {args.domain!r}")
         config = dataclasses.replace(exported.config, **overrides)
         changed = {
             name: (getattr(exported.config, name), getattr(config, name))
@@ -336,20 +415,32 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
                 f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, "
                 "asked)"
             )
-        if (exported.config.weight_ema > 0) != (config.weight_ema > 0):
+        if continuation:
+            model, trainer = _continue(model_cls, trainer_cls, init_from, exported, config, args, replay)
+        elif (exported.config.weight_ema > 0) != (config.weight_ema > 0):
             # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
             raise SystemExit(
                 f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight "
                 "average on or off; keep it > 0 or 0"
             )
-        model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
+        else:
+            model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
         trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
-    model.set_inference_buffer(buffer)
+    # A resumed run or a continuation keeps the inference buffer (and so the z_r) of the model it goes on from.
+    kept_buffer = exported.inference_buffer if (continuation or (args.resume and init_from is None)) else None
+    model.set_inference_buffer(kept_buffer if kept_buffer is not None else buffer)
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m sb3_latent.bfm.train " + shlex.join(argv) + "\n"
+    lineage = _lineage(
+        exported.lineage if init_from is not None or args.resume else None,
+        trainer.num_updates,
+        command.strip(),
+        args.data_command,
+        None if init_from is None else args.init_from,
+    )
     # A restarted or resumed run keeps what an interrupted one wrote in OUT: its commands, and
     # its CSV log (SB3's CSV writer truncates the file it opens), moved aside under this run's first update.
     earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else ""
@@ -387,11 +478,18 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
                 writer.writerow(["updates", "task", "return_mean", "return_std"])
             writer.writerows(rows)
 
+    wall_before, start = lineage["runs"][-1].get("wall_s", 0.0), time.time()
+
     def save() -> None:
-        trainer.export_model().save(checkpoint_dir, extra_files={TRAINER_FILE: trainer.state_tensors()})
+        lineage["updates"] = lineage["runs"][-1]["updates_after"] = trainer.num_updates
+        lineage["runs"][-1]["wall_s"] = round(wall_before + time.time() - start, 1)
+        exported = trainer.export_model()
+        exported.lineage = lineage
+        exported.save(checkpoint_dir, extra_files={TRAINER_FILE: trainer.state_tensors()})
 
     batch_size = model.config.batch_size
-    start = time.time()
+    if trainer.num_updates == args.steps:  # a continuation of 0 updates: the exported model, with its lineage
+        save()
     with tqdm(total=args.steps, initial=trainer.num_updates, desc=f"{args.model} pretraining", unit="upd") as bar:
         while trainer.num_updates < args.steps:
             try:

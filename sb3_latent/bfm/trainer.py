@@ -52,6 +52,10 @@ class BaseTrainer(abc.ABC):
         self.nonfinite_steps: dict[str, int] = {}
         self._nonfinite_in_a_row = 0
         self._nonfinite_this_update: tuple[str, float] | None = None
+        #: The update count at which the model's weights came from an exported model
+        #: (``bfm.train --init-from EXPORT``); until the next update, an export keeps the
+        #: buffers estimated with those weights (FB's whitening) as they are.
+        self.loaded_from_export_at: int | None = None
         self.ema_model: BaseBFM | None = None
         if model.config.weight_ema > 0:
             buffer, model.inference_buffer = model.inference_buffer, None
