@@ -1,4 +1,4 @@
-from sb3_latent.baselines import ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
+from sb3_latent.baselines import TD3Z, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
 from sb3_latent.envs import register_envs
 from sb3_latent.latent_env import BFMLatentEnv, register_latent_envs
 from sb3_latent.lola import LoLA
@@ -16,6 +16,7 @@ __all__ = [
     "TD3Init",
     "TD3WarmStart",
     "TD3WarmStartResidual",
+    "TD3Z",
     "__version__",
     "make_td3_z",
 ]

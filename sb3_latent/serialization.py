@@ -8,8 +8,8 @@ classes by import path, Box spaces, arrays and numpy scalars by their values, an
 of small SB3 objects (schedules, action noise) by class and attributes. Their ``load``
 rebuilds them (:func:`decode`) and passes them to SB3's as ``custom_objects``, and refuses a
 zip that still holds a pickled entry (one saved by SB3's own ``save``) unless
-``custom_objects`` replaces it. The ``.pth`` parts of the zip are state dicts, which SB3
-already reads with ``torch.load(weights_only=True)``.
+``custom_objects`` replaces it. The ``.pth`` parts of the zip must be state dicts of
+tensors (read with ``torch.load(weights_only=True)``); one holding a pickled object is refused.
 
 What a zip can make ``load`` do is bounded by what it can name:
 
@@ -30,6 +30,7 @@ import functools
 import io
 import json
 import pathlib
+import pickle
 import sys
 import types
 import zipfile
@@ -37,6 +38,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 #: Top-level packages whose classes a zip may name.
 IMPORTABLE_PACKAGES = frozenset({"sb3_latent", "stable_baselines3", "sb3_contrib", "rl_zoo3", "torch", "gymnasium", "numpy"})
@@ -58,7 +60,6 @@ def _is_json(value: Any) -> bool:
 @functools.cache
 def _class_bases() -> tuple[type, ...]:
     """What a class named in a zip must derive from (or be one of :func:`_is_object_class`'s)."""
-    import torch
     from stable_baselines3.common.buffers import BaseBuffer
     from stable_baselines3.common.policies import BasePolicy
 
@@ -198,9 +199,26 @@ def decode(value: Any) -> Any:  # noqa: C901 (one branch per encoded type)
     raise ValueError(f"unknown entry kind {kind!r}")
 
 
+def _check_state_dicts(archive: zipfile.ZipFile, path: Any) -> None:
+    """Refuse a ``.pth`` entry that is not a plain state dict (tensors, numbers, strings): SB3
+    reads them with ``torch.load(weights_only=True)``, which refuses pickled objects with a long
+    traceback; this names the zip and the entry in one line."""
+    for name in archive.namelist():
+        if name.endswith(".pth"):
+            try:
+                torch.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+            except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile) as error:
+                first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                raise ValueError(
+                    f"{path}: the entry {name!r} is not a plain state dict of tensors and is not loaded (a pickled "
+                    f"object could run code): {first}"
+                ) from None
+
+
 def _read_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
-    """The ``data`` JSON of an SB3 zip, without deserialising anything; a file that is no
-    such zip (truncated, another kind of file, no ``data`` entry) is a ``ValueError`` naming it."""
+    """The ``data`` JSON of an SB3 zip, without deserialising anything, after checking its
+    ``.pth`` entries (:func:`_check_state_dicts`); a file that is no such zip (truncated,
+    another kind of file, no ``data`` entry) is a ``ValueError`` naming it."""
     position = path.tell() if isinstance(path, io.BufferedIOBase) else None
     if not isinstance(path, io.BufferedIOBase):
         path = pathlib.Path(path)
@@ -209,6 +227,7 @@ def _read_data(path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any]:
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data").decode())
+            _check_state_dicts(archive, path)
     except (zipfile.BadZipFile, KeyError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: not a model zip saved by this package (truncated, or another file): {error!r}") from error
     if position is not None:
@@ -363,3 +382,24 @@ def load_replay_buffer(
         target[: len(array)] = array
     buffer.pos, buffer.full = header["pos"], header["full"]
     return buffer
+
+
+class PickleFreeOffPolicyMixin(PickleFreeSaveMixin):
+    """:class:`PickleFreeSaveMixin` for SB3's off-policy algorithms (TD3 and its subclasses): the
+    replay buffer is saved and loaded as an ``.npz`` (:func:`save_replay_buffer`), not a pickle."""
+
+    def _excluded_save_params(self) -> list[str]:
+        # SB3's TD3 gathers the actor's and critic's "running_" buffers (batch-norm statistics,
+        # e.g. a Meta Motivo actor's frozen normaliser) into lists that _setup_model rebuilds.
+        batch_norm_lists = [f"{net}_batch_norm_stats{suffix}" for net in ("actor", "critic") for suffix in ("", "_target")]
+        return [*super()._excluded_save_params(), *batch_norm_lists]
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """The replay buffer as an ``.npz`` (arrays and a JSON header), not SB3's pickle."""
+        assert self.replay_buffer is not None, "The replay buffer is not defined"  # type: ignore[attr-defined]
+        save_replay_buffer(self.replay_buffer, path)  # type: ignore[attr-defined]
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load a buffer written by :meth:`save_replay_buffer` (``truncate_last_traj`` concerns
+        SB3's HER buffers only, which these algorithms do not use)."""
+        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device, self.n_envs)  # type: ignore[attr-defined]

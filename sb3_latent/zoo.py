@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import optuna
-from stable_baselines3 import TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
+from sb3_latent.zoo_safety import harden_zoo
 
 #: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``.
 ZOO_HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "zoo_hyperparams"
@@ -52,7 +52,7 @@ def _identity(params: dict[str, Any]) -> dict[str, Any]:
 
 def algorithms() -> dict[str, type[BaseAlgorithm]]:
     """Our zoo algorithm names (paper Table 1 / Table 5) and their classes."""
-    from sb3_latent.baselines import ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual
+    from sb3_latent.baselines import TD3Z, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual
     from sb3_latent.lola import LoLA
     from sb3_latent.rela import ReLA
 
@@ -63,8 +63,8 @@ def algorithms() -> dict[str, type[BaseAlgorithm]]:
         "td3_init": TD3Init,
         "td3_warm_start": TD3WarmStart,
         "td3_warm_start_residual": TD3WarmStartResidual,
-        # TD3-z: plain SB3 TD3 on a latent env; its YAML sets the 2x1024 networks.
-        "td3_z": TD3,
+        # TD3-z: SB3's TD3 on a latent env; its YAML sets the 2x1024 networks.
+        "td3_z": TD3Z,
     }
 
 
@@ -85,12 +85,14 @@ SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
 
 
 def register_zoo() -> None:
-    """Add our envs and algorithms to rl-zoo3's tables (idempotent)."""
+    """Add our envs and algorithms to rl-zoo3's tables, and make rl-zoo3 run no code from the
+    files it reads (:mod:`sb3_latent.zoo_safety`); idempotent."""
     import rl_zoo3.hyperparams_opt as zoo_opt
     from rl_zoo3.utils import ALGOS
 
     import sb3_latent  # noqa: F401  (registers the envs)
 
+    harden_zoo()
     ALGOS.update(algorithms())
     for name, sampler in SAMPLERS.items():
         zoo_opt.HYPERPARAMS_SAMPLER[name] = sampler

@@ -4,7 +4,15 @@ The repository README's section "Paper Table 5 → code" maps every row of Table
 """
 
 from sb3_latent.baselines.policies import ZeroShotTD3Policy
-from sb3_latent.baselines.td3 import PAPER_WARM_START_STEPS, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual, make_td3_z
+from sb3_latent.baselines.td3 import (
+    PAPER_WARM_START_STEPS,
+    TD3Z,
+    ReLAa,
+    TD3Init,
+    TD3WarmStart,
+    TD3WarmStartResidual,
+    make_td3_z,
+)
 
 __all__ = [
     "PAPER_WARM_START_STEPS",
@@ -12,6 +20,7 @@ __all__ = [
     "TD3Init",
     "TD3WarmStart",
     "TD3WarmStartResidual",
+    "TD3Z",
     "ZeroShotTD3Policy",
     "make_td3_z",
 ]

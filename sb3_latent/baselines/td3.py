@@ -7,7 +7,8 @@
 - :class:`ReLAa` -- ReLA-a: ReLA's critic (frozen psi^T w_r + residual), the actor's weights
   trained instead of z.
 - :class:`TD3WarmStartResidual` -- TD3-warm-start (I, R): ReLA-a with the 5000-step warm start.
-- :func:`make_td3_z` -- TD3-z: plain SB3 TD3 on the latent env (actor and critic from scratch).
+- :class:`TD3Z` and :func:`make_td3_z` -- TD3-z: SB3's TD3 on the latent env (actor and critic
+  from scratch), saved and loaded without pickles.
 
 Like :class:`~sb3_latent.rela.ReLA`, all act on the task env with env actions (the replay
 buffer holds executed env actions), take ``bfm`` the same way and save without the BFM's weights.
@@ -29,6 +30,7 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
 from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH
 from sb3_latent.rela import ReLA
+from sb3_latent.serialization import PickleFreeOffPolicyMixin
 
 #: The paper's warm start length (appendix, "Hyperparameters").
 PAPER_WARM_START_STEPS = 5000
@@ -134,15 +136,20 @@ class TD3WarmStartResidual(ReLAa):
         super().__init__(policy, env, warm_start_steps=warm_start_steps, **kwargs)
 
 
+class TD3Z(PickleFreeOffPolicyMixin, TD3):
+    """TD3-z: SB3's TD3, unchanged, on a latent env; its zip and replay buffer hold no pickle
+    (:mod:`sb3_latent.serialization`), so a downloaded TD3-z model loads without running code."""
+
+
 def make_td3_z(
     env: GymEnv | str, learning_rate: float = 1e-4, policy_kwargs: dict[str, Any] | None = None, **kwargs: Any
-) -> TD3:
+) -> TD3Z:
     """TD3-z: plain SB3 TD3 searching the latent space through the latent env (paper Section 4.3).
 
     Actor and critic are SB3 MLPs from scratch (2x1024, paper appendix), i.e. no zero-shot
     init and no residual critic; the actor's output, in Box(-1, 1, (d,)), is the latent that
     the env maps onto the sphere and runs pi_z with. Equivalent to
-    ``TD3("MlpPolicy", "sb3_latent/<domain>-<task>-latent-v0", policy_kwargs={"net_arch": [1024, 1024]})``.
+    ``TD3Z("MlpPolicy", "sb3_latent/<domain>-<task>-latent-v0", policy_kwargs={"net_arch": [1024, 1024]})``.
 
     :param env: a BFMLatentEnv or a latent id ``sb3_latent/<domain>-<task>-latent-v0``.
     :param learning_rate: Adam learning rate (paper: 1e-4).
@@ -151,7 +158,7 @@ def make_td3_z(
     """
     if isinstance(env, str) and not env.endswith("-latent-v0"):
         raise ValueError(f"TD3-z runs on a latent env: expected an id 'sb3_latent/<domain>-<task>-latent-v0', got {env!r}")
-    return TD3(
+    return TD3Z(
         "MlpPolicy",
         env,
         learning_rate=learning_rate,

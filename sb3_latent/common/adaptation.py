@@ -40,7 +40,7 @@ from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.common.policies import bfm_actor_kwargs
 from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
-from sb3_latent.serialization import PickleFreeSaveMixin, load_replay_buffer, save_replay_buffer
+from sb3_latent.serialization import PickleFreeOffPolicyMixin
 
 SelfBFMAlgorithm = TypeVar("SelfBFMAlgorithm", bound="BFMAdaptationMixin")
 BFMArg = BaseBFM | str | os.PathLike | None
@@ -91,7 +91,7 @@ def _task_id(env: GymEnv | str) -> str:
     return spec.id
 
 
-class BFMAdaptationMixin(PickleFreeSaveMixin):
+class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
     """What ReLA and the TD3 baselines share on top of SB3's off-policy machinery:
 
     - resolving the frozen BFM (object, checkpoint path, latent env, or the shipped default),
@@ -252,20 +252,7 @@ class BFMAdaptationMixin(PickleFreeSaveMixin):
         return self.policy.z_r.cpu().numpy().copy()
 
     def _excluded_save_params(self) -> list[str]:
-        # SB3's TD3 gathers the actor's and critic's "running_" buffers (batch-norm statistics,
-        # e.g. a Meta Motivo actor's frozen normaliser) into lists that _setup_model rebuilds.
-        batch_norm_lists = [f"{net}_batch_norm_stats{suffix}" for net in ("actor", "critic") for suffix in ("", "_target")]
-        return super()._excluded_save_params() + ["bfm", "_zero_shot", *batch_norm_lists]  # type: ignore[misc]
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """The replay buffer as an ``.npz`` (arrays and a JSON header), not SB3's pickle."""
-        assert self.replay_buffer is not None, "The replay buffer is not defined"  # type: ignore[attr-defined]
-        save_replay_buffer(self.replay_buffer, path)  # type: ignore[attr-defined]
-
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """Load a buffer written by :meth:`save_replay_buffer` (``truncate_last_traj`` concerns
-        SB3's HER buffers only, which these algorithms do not use)."""
-        self.replay_buffer = load_replay_buffer(path, self.observation_space, self.action_space, self.device, self.n_envs)  # type: ignore[attr-defined]
+        return super()._excluded_save_params() + ["bfm", "_zero_shot"]  # type: ignore[misc]
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """Accepts a BFMLatentEnv too (its task env is used)."""
