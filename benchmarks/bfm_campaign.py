@@ -114,7 +114,7 @@ def select(domain: str, ship: bool) -> None:
     lineage.write_text(text)
     print(f"{lineage}: {shipped_now}")
     if wins and ship:
-        export_model(run / "checkpoint", PRETRAINED_DIR / name)
+        export_model(run / "checkpoint", PRETRAINED_DIR / name, overwrite=True)
         print(f"exported {run / 'checkpoint'} to {PRETRAINED_DIR / name}: refresh its model card's zero-shot table")
 
 

@@ -35,3 +35,18 @@ def check_argument_types(
     for name, value in (bools or {}).items():
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"{owner}: {name} must be a bool (true or false in YAML), got {value!r}")
+
+
+def check_learning_rate(owner: str, rate: Any, progress_remaining: float) -> None:
+    """Raise a ``ValueError`` if a learning-rate schedule gives a negative or non-finite rate
+    (an optimiser would follow it: a negative rate climbs the loss).
+
+    :param owner: the algorithm (named in the message).
+    :param rate: the schedule's value at ``progress_remaining``.
+    :param progress_remaining: SB3's progress, 1 at the start of ``learn`` and 0 at its end.
+    """
+    if not (isinstance(rate, (int, float, np.integer, np.floating)) and np.isfinite(rate) and rate >= 0):
+        raise ValueError(
+            f"{owner}: the learning-rate schedule gives {rate!r} at progress remaining {progress_remaining:.3f}: "
+            "expected a finite rate >= 0"
+        )

@@ -20,7 +20,7 @@ from stable_baselines3.common.monitor import Monitor
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs import DMCTaskEnv, domains_with_envs, env_id, parse_env_id, task_names
+from sb3_latent.envs import DMCTaskEnv, domains_with_envs, env_id, parse_env_id, reward_kwargs, task_names
 
 
 def latent_env_id(domain: str, task: str) -> str:
@@ -92,7 +92,8 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
     the task's action space clipped to [-1, 1]. Observations, rewards, truncation and
     ``reset(options={"state": s})`` are the task env's.
 
-    At construction the task reward is relabelled over the BFM's inference buffer to give
+    At construction the task reward (with the task env's arguments that change it, such as
+    pointmass's ``reach_margin``) is relabelled over the BFM's inference buffer to give
     the reward weights ``w_r`` (regression scale, for value estimates ``psi^T w_r``) and the
     zero-shot latent ``z_r = project(w_r)``.
 
@@ -129,7 +130,9 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
         bfm.check_domain(self.task_id, domain, source=source)
         bfm.check_spaces(self.task_env.observation_space, self.task_env.action_space, source=source)
 
-        w_r = task_reward_weights(bfm, self.task_id).cpu().numpy().astype(np.float32)
+        #: The task env's arguments that change its reward (:func:`~sb3_latent.envs.reward_kwargs`), used by z_r's inference.
+        self.reward_kwargs: dict[str, Any] = reward_kwargs(self.task_env)
+        w_r = task_reward_weights(bfm, self.task_id, self.reward_kwargs).cpu().numpy().astype(np.float32)
         if not np.isfinite(w_r).all() or not w_r.any():
             raise ValueError(
                 f"{source}: the reward of {self.task_id} is zero (or not finite) on every state of the inference buffer: "

@@ -342,6 +342,39 @@ def save_replay_buffer(buffer: Any, path: str | pathlib.Path | io.BufferedIOBase
         np.savez(path, **contents)
 
 
+def _check_replay_contents(header: Any, arrays: dict[str, np.ndarray], path: Any) -> None:
+    """Refuse a replay-buffer header whose sizes and write position disagree with its arrays
+    (a buffer that loads and then fails, or samples unwritten rows, in ``learn``), and any
+    non-finite or non-numeric transition value."""
+    fields = {"class": str, "buffer_size": int, "n_envs": int, "pos": int, "full": bool}
+    fields.update(optimize_memory_usage=bool, handle_timeout_termination=bool, kwargs=dict)
+    if not isinstance(header, dict):
+        raise ValueError(f"{path}: the replay buffer's header is a {type(header).__name__}, not a JSON object")
+    for key, kind in fields.items():
+        value = header.get(key)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ValueError(f"{path}: header field {key!r} is {value!r}, expected a {kind.__name__}")
+    size, pos = header["buffer_size"], header["pos"]
+    if size < 1 or header["n_envs"] < 1:
+        raise ValueError(f"{path}: header buffer_size={size}, n_envs={header['n_envs']}: expected >= 1")
+    if not 0 <= pos < size:
+        raise ValueError(f"{path}: header pos={pos} is outside the buffer's {size} rows")
+    rows = size if header["full"] else pos
+    for name, array in arrays.items():
+        extra = 1 if name == "observations" and header["optimize_memory_usage"] and not header["full"] else 0
+        if array.ndim == 0 or len(array) not in (rows, min(rows + extra, size)):
+            raise ValueError(
+                f"{path}: array {name!r} has {array.shape[0] if array.ndim else 0} rows, but the header "
+                f"(pos={pos}, full={header['full']}) says {rows} are filled"
+            )
+        if not np.issubdtype(array.dtype, np.number) and array.dtype != np.bool_:
+            raise ValueError(f"{path}: array {name!r} holds {array.dtype}, not numbers")
+        bad = ~np.isfinite(array) if np.issubdtype(array.dtype, np.floating) else None
+        if bad is not None and bad.any():
+            where = tuple(np.argwhere(bad)[0])
+            raise ValueError(f"{path}: array {name!r} holds a non-finite value ({array[where]}) at row {where[0]}")
+
+
 def load_replay_buffer(
     path: str | pathlib.Path | io.BufferedIOBase, observation_space: Any, action_space: Any, device: Any, n_envs: int
 ) -> Any:
@@ -359,6 +392,7 @@ def load_replay_buffer(
         raise ValueError(
             f"{path}: not a replay buffer saved by this package (an .npz with a header; SB3's pickles are not read): {error}"
         ) from error
+    _check_replay_contents(header, arrays, path)
     cls = _import_class(header["class"])
     if not issubclass(cls, ReplayBuffer):
         raise ValueError(f"{path}: {header['class']} is not a ReplayBuffer")

@@ -27,10 +27,9 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from sb3_latent.arguments import check_argument_types
 from sb3_latent.baselines.policies import ZeroShotTD3Policy
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, split_env
+from sb3_latent.common.adaptation import BFMAdaptationMixin, BFMArg, CheckedTD3Mixin, split_env
 from sb3_latent.common.policies import SCRATCH_CRITIC_ARCH
 from sb3_latent.rela import ReLA
-from sb3_latent.serialization import PickleFreeOffPolicyMixin
 
 #: The paper's warm start length (appendix, "Hyperparameters").
 PAPER_WARM_START_STEPS = 5000
@@ -136,9 +135,10 @@ class TD3WarmStartResidual(ReLAa):
         super().__init__(policy, env, warm_start_steps=warm_start_steps, **kwargs)
 
 
-class TD3Z(PickleFreeOffPolicyMixin, TD3):
+class TD3Z(CheckedTD3Mixin, TD3):
     """TD3-z: SB3's TD3, unchanged, on a latent env; its zip and replay buffer hold no pickle
-    (:mod:`sb3_latent.serialization`), so a downloaded TD3-z model loads without running code."""
+    (:mod:`sb3_latent.serialization`), so a downloaded TD3-z model loads without running code,
+    and its hyperparameters are checked as ReLA's (:class:`~sb3_latent.common.adaptation.CheckedTD3Mixin`)."""
 
 
 def make_td3_z(

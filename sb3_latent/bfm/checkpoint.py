@@ -133,6 +133,11 @@ def save_bfm(bfm: BaseBFM, path: str | os.PathLike, extra_files: dict[str, dict[
             f"{path} holds {', '.join(lost)} (a training run's state, needed to resume it), which saving a model there "
             "would delete: save to another folder"
         )
+    if (path / CONFIG_FILE).is_file() and not _is_checkpoint_file(path / CONFIG_FILE):
+        raise CheckpointError(
+            f"{path / CONFIG_FILE} is not a checkpoint's (no field 'kind'), which saving a model there would replace: "
+            "save to another folder"
+        )
     # A non-finite weight (a diverged run) never replaces a checkpoint: checked before anything is written.
     state = {k: v.detach().cpu().contiguous() for k, v in bfm.state_dict().items()}
     extra = {name: {k: v.detach().cpu().contiguous() for k, v in t.items()} for name, t in (extra_files or {}).items()}
@@ -192,8 +197,16 @@ def checked_fingerprint(bfm: BaseBFM, expected: str | None, source: str) -> str:
 
 
 def _is_checkpoint_file(path: Path) -> bool:
-    """The files a checkpoint consists of; any other file in its folder belongs to the user."""
-    return path.name == CONFIG_FILE or path.suffix == ".safetensors"
+    """The files a checkpoint consists of: its ``.safetensors`` files and a ``config.json`` that
+    names a model ``kind``. Any other file in its folder (a README, a run's own ``config.json``)
+    belongs to the user."""
+    if path.name != CONFIG_FILE:
+        return path.suffix == ".safetensors"
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(config, dict) and "kind" in config
 
 
 def recover_interrupted_save(path: str | os.PathLike) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.bfm.checkpoint import load_bfm
+from sb3_latent.bfm.checkpoint import BUFFER_FILE, WEIGHTS_FILE, CheckpointError, load_bfm, read_checkpoint_config
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 
@@ -95,15 +95,20 @@ def resolve_bfm(bfm: BaseBFM | str | os.PathLike | None, domain: str | None = No
     raise TypeError(f"bfm must be a BaseBFM, a checkpoint folder, a shipped model's name or None, got {type(bfm).__name__}")
 
 
-def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size: int | None = None) -> Path:
+def export_model(
+    checkpoint: str | Path, out: str | Path, inference_buffer_size: int | None = None, overwrite: bool = False
+) -> Path:
     """Copy a training checkpoint as a frozen model: the validated model and its inference
     buffer, without the trainer's state (targets, optimisers) that only resuming needs.
 
     :param checkpoint: a training checkpoint folder (``RUN/checkpoint``)
-    :param out: the folder to write
+    :param out: the folder to write: a new or empty one, or an exported model to replace (with
+        ``overwrite``; what it holds besides the model, such as a README, is kept). A folder that
+        holds other files and no model (a run's folder, with its own ``config.json``) is refused.
     :param inference_buffer_size: keep only this many inference-buffer rows, drawn uniformly
         (seed 0), to make a smaller folder; the model's weights and its other buffers (e.g. FB's
         whitening, estimated on the checkpoint's full inference buffer) are kept as they are
+    :param overwrite: replace the exported model that ``out`` holds
     :return: ``out``
     """
     if Path(out).resolve() == Path(checkpoint).resolve():
@@ -112,6 +117,7 @@ def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size:
         )
     if inference_buffer_size is not None and inference_buffer_size < 1:
         raise ValueError(f"inference_buffer_size must be at least 1, got {inference_buffer_size}")
+    _check_export_folder(Path(out), overwrite)
     model = load_bfm(checkpoint)
     if inference_buffer_size is not None:
         if model.inference_buffer is None:
@@ -119,3 +125,21 @@ def export_model(checkpoint: str | Path, out: str | Path, inference_buffer_size:
         model.set_inference_buffer(model.inference_buffer.subsample(inference_buffer_size, seed=0))
     model.save(out)
     return Path(out)
+
+
+def _check_export_folder(out: Path, overwrite: bool) -> None:
+    """Refuse an ``out`` of :func:`export_model` that holds files but no model, or a model
+    without ``overwrite``. A run's checkpoint (its trainer state) is left to
+    :func:`~sb3_latent.bfm.checkpoint.save_bfm`, which refuses it naming that state."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    try:
+        read_checkpoint_config(out)
+    except CheckpointError as error:
+        raise ValueError(
+            f"{out} holds files but no exported model ({error}): exporting there would replace them; "
+            "choose a new or empty folder"
+        ) from error
+    run_state = any(file.name not in (WEIGHTS_FILE, BUFFER_FILE) for file in out.glob("*.safetensors"))
+    if not overwrite and not run_state:
+        raise ValueError(f"{out} holds an exported model: pass --overwrite (overwrite=True) to replace it")

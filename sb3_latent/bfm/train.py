@@ -35,13 +35,17 @@ update range, its commands, its training wall time and the command that made its
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import dataclasses
+import fcntl
 import json
+import os
 import shlex
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -517,9 +521,35 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
     return checkpoint_dir
 
 
+@contextlib.contextmanager
+def run_folder_lock(out: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the run folder ``out`` (created if new) while a run writes it:
+    a second ``bfm.train`` on the same ``--out`` is refused, since its start would clean up the
+    temporary folder of the first one's checkpoint save. The lock goes with the process; a
+    folder it created is removed again if the run wrote nothing (it was refused)."""
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    folder = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(folder, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SystemExit(
+                f"--out {out}: another bfm.train is writing this run folder (it holds its lock): wait for it to end, "
+                "or choose another --out"
+            ) from None
+        yield
+    finally:
+        os.close(folder)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
-    run(build_parser().parse_args(argv), argv)
+    args = build_parser().parse_args(argv)
+    with run_folder_lock(Path(args.out)):
+        run(args, argv)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import torch
 
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.envs import parse_env_id, relabel
+from sb3_latent.envs import reward_kwargs as env_reward_kwargs
 
 
 def _env_id(env: str | gym.Env) -> str:
@@ -21,22 +22,29 @@ def _env_id(env: str | gym.Env) -> str:
     return env.spec.id
 
 
-def task_reward_weights(bfm: BaseBFM, env: str | gym.Env) -> torch.Tensor:
+def task_reward_weights(bfm: BaseBFM, env: str | gym.Env, reward_kwargs: dict[str, Any] | None = None) -> torch.Tensor:
     """w_r for a task: its reward, relabelled over the model's inference buffer, regressed on
-    the features (no env interaction). ``env`` is a task env or its id."""
+    the features (no env interaction).
+
+    :param env: a task env or its id.
+    :param reward_kwargs: the task arguments that change its reward (default: those of ``env``
+        if it is an env, :func:`~sb3_latent.envs.reward_kwargs`; none for an id).
+    """
     buffer = bfm.inference_buffer
     if buffer is None:
         raise ValueError("this BFM has no inference buffer: attach one with set_inference_buffer() before inferring z")
     env_id = _env_id(env)
     bfm.check_domain(env_id, parse_env_id(env_id)[0], source=type(bfm).__name__)
-    rewards = relabel(env_id, buffer.next_physics, buffer.action)
+    if reward_kwargs is None:
+        reward_kwargs = {} if isinstance(env, str) else env_reward_kwargs(env)
+    rewards = relabel(env_id, buffer.next_physics, buffer.action, **reward_kwargs)
     with torch.no_grad():
         return bfm.reward_weights(buffer.next_observation, rewards.astype(np.float32))
 
 
-def infer_task_z(bfm: BaseBFM, env: str | gym.Env) -> torch.Tensor:
-    """The zero-shot latent z_r = project(w_r) for a task env or id."""
-    return bfm.project_z(task_reward_weights(bfm, env))
+def infer_task_z(bfm: BaseBFM, env: str | gym.Env, reward_kwargs: dict[str, Any] | None = None) -> torch.Tensor:
+    """The zero-shot latent z_r = project(w_r) for a task env or id (see :func:`task_reward_weights`)."""
+    return bfm.project_z(task_reward_weights(bfm, env, reward_kwargs))
 
 
 def episode_returns(envs: gym.vector.VectorEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int = 0) -> np.ndarray:

@@ -32,12 +32,13 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
-from sb3_latent.arguments import check_argument_types
+from sb3_latent.arguments import check_argument_types, check_learning_rate
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.checkpoint import CheckpointError, checked_fingerprint
 from sb3_latent.bfm.pretrained import resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.common.policies import bfm_actor_kwargs
+from sb3_latent.envs.dmc_env import REWARD_KWARGS, reward_kwargs
 from sb3_latent.envs.suite import parse_env_id
 from sb3_latent.latent_env import BFMLatentEnv, changing_wrappers
 from sb3_latent.serialization import PickleFreeOffPolicyMixin
@@ -82,16 +83,76 @@ def split_env(env: GymEnv | str | None) -> tuple[GymEnv | str | None, BaseBFM | 
     return latent.task_env, latent.bfm, latent
 
 
-def _task_id(env: GymEnv | str) -> str:
+def task_of(env: GymEnv | str) -> tuple[str, dict[str, Any]]:
+    """The task of a task env, its id or a VecEnv: its id and the arguments that change its
+    reward (:func:`~sb3_latent.envs.reward_kwargs`). Every copy of a VecEnv must have the same:
+    z_r and w_r are one task's."""
     if isinstance(env, str):
-        return env
-    spec = env.get_attr("spec", [0])[0] if isinstance(env, VecEnv) else env.spec
-    if spec is None:
-        raise ValueError("the env has no spec id: pass the task's id, e.g. 'sb3_latent/pointmass_maze-reach_top_left-v0'")
-    return spec.id
+        return env, {}
+    if not isinstance(env, VecEnv):
+        if env.spec is None:
+            raise ValueError("the env has no spec id: pass the task's id, e.g. 'sb3_latent/pointmass_maze-reach_top_left-v0'")
+        return env.spec.id, reward_kwargs(env)
+    specs = env.get_attr("spec")
+    try:
+        kwargs = [{k: v for k, v in task_kwargs.items() if k in REWARD_KWARGS} for task_kwargs in env.get_attr("task_kwargs")]
+    except AttributeError:  # not DMC task envs (HumEnv): no reward arguments
+        kwargs = [{}] * env.num_envs
+    if any(spec is None for spec in specs):
+        raise ValueError("a copy of the VecEnv has no spec id: build it from a task id, e.g. with make_vec_env(task_id)")
+    tasks = [(spec.id, kw) for spec, kw in zip(specs, kwargs, strict=True)]
+    for i, task in enumerate(tasks):
+        if task != tasks[0]:
+            raise ValueError(
+                f"the VecEnv mixes tasks: copy 0 is {_describe(*tasks[0])}, copy {i} is {_describe(*task)}; "
+                "the zero-shot latent z_r and the reward weights w_r are one task's"
+            )
+    return tasks[0]
 
 
-class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
+def _describe(task_id: str, kwargs: dict[str, Any]) -> str:
+    return task_id + (f" ({', '.join(f'{k}={v!r}' for k, v in sorted(kwargs.items()))})" if kwargs else "")
+
+
+class CheckedTD3Mixin(PickleFreeOffPolicyMixin):
+    """SB3's TD3 with its hyperparameters checked when the model is set up (for a model being
+    loaded as for a new one: SB3 checks none of them) and a learning-rate schedule checked at
+    every update; saved and loaded without pickles (:class:`~sb3_latent.serialization.PickleFreeOffPolicyMixin`)."""
+
+    def _check_hyperparameters(self) -> None:
+        """Refuse TD3 values that would silently break adaptation (SB3 checks none of them);
+        run by :meth:`_setup_model`."""
+        owner = type(self).__name__
+        gamma, tau = self.gamma, self.tau  # type: ignore[attr-defined]
+        check_argument_types(
+            owner,
+            ints={name: getattr(self, name) for name in ("buffer_size", "batch_size", "policy_delay")},
+            numbers={"gamma": gamma, "tau": tau, "target_policy_noise": self.target_policy_noise},  # type: ignore[attr-defined]
+        )
+        if not 0.0 < gamma <= 1.0:  # also refuses NaN
+            raise ValueError(f"{owner}: gamma={gamma!r}: expected a discount in (0, 1]")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"{owner}: tau={tau!r}: expected a soft-update rate in (0, 1]")
+        for name in ("buffer_size", "batch_size", "policy_delay"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{owner}: {name}={getattr(self, name)!r}: expected >= 1")
+        for name in ("target_policy_noise", "target_noise_clip"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{owner}: {name}={value!r}: expected a finite value >= 0")
+
+    def _update_learning_rate(self, optimizers: Any) -> None:
+        """SB3's, refusing a schedule that gives a negative or non-finite rate (it would be followed)."""
+        progress = self._current_progress_remaining  # type: ignore[attr-defined]
+        check_learning_rate(type(self).__name__, self.lr_schedule(progress), progress)  # type: ignore[attr-defined]
+        super()._update_learning_rate(optimizers)  # type: ignore[misc]
+
+    def _setup_model(self) -> None:
+        self._check_hyperparameters()
+        super()._setup_model()  # type: ignore[misc]
+
+
+class BFMAdaptationMixin(CheckedTD3Mixin):
     """What ReLA and the TD3 baselines share on top of SB3's off-policy machinery:
 
     - resolving the frozen BFM (object, checkpoint path, latent env, or the shipped default),
@@ -135,9 +196,12 @@ class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
         #: Steps not stored in the replay buffer for a non-finite observation, action or reward.
         self.nonfinite_dropped_transitions = 0
         self._zero_shot: tuple[th.Tensor, th.Tensor] | None = None
+        self.adapted_task: list[Any] | None = None
         if env is None:
             return
-        task_id = _task_id(env)
+        task_id, task_kwargs = task_of(env)
+        #: The task this model adapts to: its id and reward arguments (saved; a model loaded on another task is refused).
+        self.adapted_task = [task_id, task_kwargs]
         self._resolve_bfm(domain=parse_env_id(task_id)[0])
         assert isinstance(self.bfm, BaseBFM)
         if latent is not None:
@@ -145,7 +209,7 @@ class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
             z_r = th.as_tensor(np.asarray(latent.z_r), dtype=th.float32)
         else:
             with th.no_grad():
-                w_r = task_reward_weights(self.bfm, task_id).float().cpu()
+                w_r = task_reward_weights(self.bfm, task_id, task_kwargs).float().cpu()
                 z_r = self.bfm.project_z(w_r).cpu()
         self._zero_shot = (z_r, w_r)
 
@@ -173,7 +237,19 @@ class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
         self.bfm, self.bfm_fingerprint = bfm, checked_fingerprint(bfm, self.bfm_fingerprint, repr(self.bfm_source))
         return bfm
 
+    def _check_task(self, env: GymEnv | None) -> None:
+        """Refuse an env of another task than the one this model adapted to (its z_r and w_r)."""
+        if env is None or self.adapted_task is None:
+            return
+        task = list(task_of(env))
+        if task != list(self.adapted_task):
+            raise ValueError(
+                f"{type(self).__name__} adapted to {_describe(*self.adapted_task)} (its z_r and reward weights w_r); "
+                f"the env is {_describe(*task)}. Start a new model for that task"
+            )
+
     def _setup_model(self) -> None:
+        self._check_task(self.env)  # type: ignore[attr-defined]
         bfm = self._resolve_bfm()
         self.policy_kwargs = {**bfm_actor_kwargs(bfm), **self.policy_kwargs}
         super()._setup_model()  # type: ignore[misc]
@@ -257,6 +333,7 @@ class BFMAdaptationMixin(PickleFreeOffPolicyMixin):
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """Accepts a BFMLatentEnv too (its task env is used)."""
         task_env, _, _ = split_env(env)
+        self._check_task(task_env)
         super().set_env(task_env, force_reset)  # type: ignore[misc]
 
     @classmethod

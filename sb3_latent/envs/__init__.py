@@ -12,7 +12,7 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
     from sb3_latent.envs import humenv
     from sb3_latent.envs.custom import combine, register_task
-    from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation
+    from sb3_latent.envs.dmc_env import DMCTaskEnv, flatten_observation, reward_kwargs
     from sb3_latent.envs.relabel import relabel
     from sb3_latent.envs.suite import (
         EPISODE_STEPS,
@@ -38,6 +38,7 @@ __all__ = [
     "env_id",
     "flatten_observation",
     "make_physics_env",
+    "reward_kwargs",
     "parse_env_id",
     "register_envs",
     "register_task",

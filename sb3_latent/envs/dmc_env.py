@@ -24,6 +24,20 @@ def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
     return np.concatenate([np.asarray(value, dtype=np.float64).ravel() for value in observation.values()]).astype(np.float32)
 
 
+#: Task arguments that change the reward (pointmass's ``reach_margin``); ``start`` changes only the start states.
+REWARD_KWARGS = ("reach_margin",)
+
+
+def reward_kwargs(env: gym.Env) -> dict[str, Any]:
+    """The arguments of the task env inside ``env`` (wrappers allowed) that change its reward,
+    e.g. ``{"reach_margin": 0.5}`` for ``gym.make(id, reach_margin=0.5)``; ``{}`` for the default reward."""
+    try:
+        task_kwargs = env.get_wrapper_attr("task_kwargs")
+    except AttributeError:  # not a DMCTaskEnv (e.g. HumEnv): its reward has no arguments here
+        return {}
+    return {key: value for key, value in task_kwargs.items() if key in REWARD_KWARGS}
+
+
 class DMCTaskEnv(DmControlCompatibilityV0):
     """
     One of the 19 tasks, or a task of :func:`~sb3_latent.envs.register_task`, as a Gymnasium env.
@@ -63,6 +77,8 @@ class DMCTaskEnv(DmControlCompatibilityV0):
         # Pickle by name: the dm_control env itself cannot be pickled.
         EzPickle.__init__(self, domain, task, render_mode, render_kwargs, **task_kwargs)
         self.domain, self.task_name = domain, task
+        #: The task's extra arguments (pointmass: ``reach_margin``, ``start``).
+        self.task_kwargs: dict[str, Any] = dict(task_kwargs)
         obs_size = sum(int(np.prod(spec.shape)) for spec in self._env.observation_spec().values())
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=self._env.action_spec().shape, dtype=np.float32)

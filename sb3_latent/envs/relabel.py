@@ -1,6 +1,7 @@
 """Reward relabelling: score stored physics states with any task's reward."""
 
 import functools
+from typing import Any
 
 import numpy as np
 
@@ -10,12 +11,12 @@ from sb3_latent.envs.suite import REGISTERED_TASKS, TaskEnvironment, make_physic
 
 
 @functools.cache
-def _scoring_env(env_id: str) -> TaskEnvironment:
+def _scoring_env(env_id: str, **reward_kwargs: Any) -> TaskEnvironment:
     # One reusable physics per task: building a model costs far more than scoring a row.
-    return make_physics_env(*parse_env_id(env_id))
+    return make_physics_env(*parse_env_id(env_id), **reward_kwargs)
 
 
-def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray, **reward_kwargs: Any) -> np.ndarray:
     """
     The rewards a task gives to stored transitions.
 
@@ -30,13 +31,15 @@ def relabel(env_id: str, physics_states: np.ndarray, actions: np.ndarray) -> np.
     :param physics_states: ``physics.get_state()`` rows, shape ``[N, state_size]`` (HumEnv:
         :func:`sb3_latent.envs.humenv.relabel`)
     :param actions: the actions, shape ``[N, action_dim]``
+    :param reward_kwargs: the task arguments that change its reward (:func:`~sb3_latent.envs.reward_kwargs`,
+        e.g. pointmass's ``reach_margin``)
     :return: rewards, shape ``[N]``, float64
     :raises ValueError: for a shape that does not fit the task, or a non-finite entry
     """
     domain, task = parse_env_id(env_id)
     if domain == humenv.DOMAIN:
         return humenv.relabel(task, physics_states, actions)
-    env = _scoring_env(env_id)
+    env = _scoring_env(env_id, **reward_kwargs)
     state_size, action_dim = env.state_size, env.action_spec().shape[0]
     physics_states = np.asarray(physics_states, dtype=np.float64)
     actions = np.asarray(actions, dtype=np.float64)

@@ -16,13 +16,14 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from gymnasium.wrappers import TimeLimit
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecMonitor
 
-from sb3_latent.arguments import check_argument_types
+from sb3_latent.arguments import check_argument_types, check_learning_rate
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.checkpoint import checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
@@ -35,6 +36,20 @@ SelfLoLA = TypeVar("SelfLoLA", bound="LoLA")
 
 #: Task-env constructor arguments that do not describe the task (not passed to the rollout envs).
 _NON_TASK_KWARGS = ("domain", "task", "render_mode", "render_kwargs")
+
+
+#: The most lookahead rollouts per update: each is a MuJoCo env of the batch built by :meth:`LoLA._setup_task`.
+MAX_TRAJECTORIES = 4096
+
+
+def _episode_limits(env: gym.Env) -> list[int]:
+    """The step limits of the ``TimeLimit`` wrappers around ``env``."""
+    limits = []
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, TimeLimit):
+            limits.append(env._max_episode_steps)
+        env = env.env
+    return limits
 
 
 def check_discount(gamma: Any, name: str) -> float:
@@ -241,32 +256,6 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             seed=seed,
             supported_action_spaces=(spaces.Box,),
         )
-        check_argument_types(
-            "LoLA",
-            ints={
-                "n_trajectories": n_trajectories,
-                "n_latents_per_state": n_latents_per_state,
-                "lookahead_horizon": lookahead_horizon,
-                "buffer_size": buffer_size,
-            },
-            bools={"bootstrap": bootstrap},
-        )
-        if buffer_size < 1:
-            raise ValueError(f"buffer_size must be at least 1 (visited states kept for nu), got {buffer_size}")
-        if n_latents_per_state < 2:
-            raise ValueError(f"n_latents_per_state must be at least 2 (leave-one-out baseline), got {n_latents_per_state}")
-        if n_trajectories < n_latents_per_state or n_trajectories % n_latents_per_state:
-            raise ValueError(
-                f"n_trajectories ({n_trajectories}) must be a positive multiple of n_latents_per_state ({n_latents_per_state})"
-            )
-        if not 1 <= lookahead_horizon <= EPISODE_STEPS:
-            raise ValueError(f"lookahead_horizon must be in [1, {EPISODE_STEPS}], got {lookahead_horizon}")
-        if not 0.0 <= reset_prob <= 1.0:
-            raise ValueError(f"reset_prob must be in [0, 1], got {reset_prob}")
-        if z_init not in ("zero_shot", "random"):
-            raise ValueError(f"z_init must be 'zero_shot' or 'random', got {z_init!r}")
-        if gamma is not None:
-            check_discount(gamma, "gamma")
         initial_rate = learning_rate(1.0) if callable(learning_rate) else learning_rate
         if not (isinstance(initial_rate, numbers.Real) and math.isfinite(initial_rate) and initial_rate > 0):
             raise ValueError(f"learning_rate must be finite and > 0 (or a schedule starting so), got {initial_rate!r}")
@@ -282,12 +271,54 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         self._skipped_in_a_row = 0
         #: SHA-256 of the BFM's weights (saved with the model, checked against the env's BFM on load).
         self.bfm_fingerprint: str | None = None
+        #: The task adapted to: its id and the arguments that change its reward (saved, checked like the BFM).
+        self.adapted_task: list[Any] | None = None
         self._task: _Task | None = None
         if _init_setup_model:
             self._setup_model()
 
     # -- setup ---------------------------------------------------------------------------
+    def _check_hyperparameters(self) -> None:
+        """Refuse values that would break LoLA; run by :meth:`_setup_model`, so for a model
+        being loaded (whose zip may hold anything) as for a new one."""
+        check_argument_types(
+            "LoLA",
+            ints={
+                "n_trajectories": self.n_trajectories,
+                "n_latents_per_state": self.n_latents_per_state,
+                "lookahead_horizon": self.lookahead_horizon,
+                "buffer_size": self.buffer_size,
+            },
+            bools={"bootstrap": self.bootstrap},
+            numbers={"reset_prob": self.reset_prob},
+        )
+        if self.buffer_size < 1:
+            raise ValueError(f"buffer_size must be at least 1 (visited states kept for nu), got {self.buffer_size}")
+        k, n = self.n_latents_per_state, self.n_trajectories
+        if k < 2:
+            raise ValueError(f"n_latents_per_state must be at least 2 (leave-one-out baseline), got {k}")
+        if n < k or n % k:
+            raise ValueError(f"n_trajectories ({n}) must be a positive multiple of n_latents_per_state ({k})")
+        if n > MAX_TRAJECTORIES:
+            raise ValueError(
+                f"n_trajectories={n}: at most {MAX_TRAJECTORIES} (one MuJoCo env each, built up front; the paper uses 10)"
+            )
+        if not 1 <= self.lookahead_horizon <= EPISODE_STEPS:
+            raise ValueError(f"lookahead_horizon must be in [1, {EPISODE_STEPS}], got {self.lookahead_horizon}")
+        if not 0.0 <= self.reset_prob <= 1.0:
+            raise ValueError(f"reset_prob must be in [0, 1], got {self.reset_prob}")
+        if self.z_init not in ("zero_shot", "random"):
+            raise ValueError(f"z_init must be 'zero_shot' or 'random', got {self.z_init!r}")
+        if self.gamma is not None:
+            check_discount(self.gamma, "gamma")
+
+    def _update_learning_rate(self, optimizers: Any) -> None:
+        """SB3's, refusing a schedule that gives a negative or non-finite rate."""
+        check_learning_rate("LoLA", self.lr_schedule(self._current_progress_remaining), self._current_progress_remaining)
+        super()._update_learning_rate(optimizers)
+
     def _setup_model(self) -> None:
+        self._check_hyperparameters()
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
@@ -298,9 +329,11 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             self.policy.set_mean(task.z_r if self.z_init == "zero_shot" else task.bfm.sample_z(1)[0])
 
     def _latent_env(self, env: GymEnv) -> BFMLatentEnv:
-        """The BFMLatentEnv behind ``env`` (a VecEnv), checked against the BFM this model was
-        adapted on, if any (a latent z means nothing on another model's latent space), and
-        refused if wrapped in what LoLA's own rollouts would bypass."""
+        """The BFMLatentEnv behind ``env`` (a VecEnv), checked against the BFM and the task this
+        model was adapted on, if any (a latent z means nothing on another model's latent space,
+        and z_r, w_r are one task's); every copy of the VecEnv must be the same task on the same
+        BFM, none wrapped in what LoLA's own rollouts would bypass, and none cut shorter than the
+        lookahead rollouts."""
         wrappers = []
         while isinstance(env, VecEnvWrapper):
             if not isinstance(env, VecMonitor):
@@ -308,19 +341,33 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
             env = env.venv
         if not isinstance(env, DummyVecEnv):
             raise ValueError(f"LoLA reads its latent env in-process: pass it or a DummyVecEnv, not a {type(env).__name__}")
-        latent_env = env.envs[0].unwrapped
-        if not isinstance(latent_env, BFMLatentEnv):
-            raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
-        wrappers += changing_wrappers(env.envs[0]) + changing_wrappers(latent_env.task_env)
-        if wrappers:
-            raise ValueError(
-                f"LoLA rolls out its own batch of {latent_env.task_id} envs, built from the id: the wrappers {wrappers} "
-                "(around the latent env, its task env or the VecEnv) would have no effect on them. Remove them; "
-                "ReLA and the TD3 baselines step a wrapped task env as it is"
-            )
-        source = latent_env.bfm_path or type(latent_env.bfm).__name__
-        self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, source)
-        return latent_env
+        for i, copy_env in enumerate(env.envs):
+            latent_env = copy_env.unwrapped
+            if not isinstance(latent_env, BFMLatentEnv):
+                raise ValueError(f"LoLA adapts the latent of a BFM: it needs a BFMLatentEnv, got {type(latent_env).__name__}")
+            wrappers += changing_wrappers(copy_env) + changing_wrappers(latent_env.task_env)
+            if wrappers:
+                raise ValueError(
+                    f"LoLA rolls out its own batch of {latent_env.task_id} envs, built from the id: the wrappers {wrappers} "
+                    f"(around the latent env of copy {i}, its task env or the VecEnv) would have no effect on them. "
+                    "Remove them; ReLA and the TD3 baselines step a wrapped task env as it is"
+                )
+            limit = min(_episode_limits(copy_env) + _episode_limits(latent_env.task_env), default=EPISODE_STEPS)
+            if limit < self.lookahead_horizon:
+                raise ValueError(
+                    f"{latent_env.task_id}: its episodes end after {limit} steps (copy {i}), but LoLA's lookahead "
+                    f"rollouts run lookahead_horizon={self.lookahead_horizon} steps: set lookahead_horizon <= {limit}"
+                )
+            task = [latent_env.task_id, latent_env.reward_kwargs]
+            if self.adapted_task is not None and task != list(self.adapted_task):
+                raise ValueError(
+                    f"LoLA adapted to {self.adapted_task[0]} {self.adapted_task[1] or ''} (its z_r and w_r); copy {i} of "
+                    f"the env is {task[0]} {task[1] or ''}: start a new model for that task"
+                )
+            source = latent_env.bfm_path or type(latent_env.bfm).__name__
+            self.bfm_fingerprint = checked_fingerprint(latent_env.bfm, self.bfm_fingerprint, source)
+            self.adapted_task = task
+        return env.envs[0].unwrapped
 
     def _setup_task(self, latent_env: BFMLatentEnv | None = None) -> None:
         """Read the BFM, w_r and z_r from the latent env (``latent_env`` if already checked by
