@@ -219,8 +219,9 @@ def test_envs_refuse_non_finite_actions_and_states(domain, batched):
             env.step(bad_action)
         with pytest.raises(ValueError, match="state"):
             env.reset(options={"state": bad_state})
-    with pytest.raises(ValueError, match="action"):
-        env.step(np.zeros(action.size + 1, np.float32))
+    for bad_action in (np.zeros(action.size + 1, np.float32), np.full(action.shape, "0.1"), action + 1j):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad_action)
     np.testing.assert_array_equal(env.get_state(), state)  # nothing was stepped or restored
     env.close()
 

@@ -109,3 +109,26 @@ def test_relabel_equals_online_rewards():
     np.testing.assert_array_equal(relabel(env.spec.id, np.stack(qpos_qvel), np.stack(actions)), rewards)
     with pytest.raises(ValueError, match="physics_states"):
         relabel(env.spec.id, np.stack(states)[:, :10], np.stack(actions))
+
+
+def test_envs_refuse_non_finite_and_non_real_actions_and_diverged_states():
+    env, envs = gym.make(ID).unwrapped, gym.make_vec(ID, num_envs=2)
+    env.reset(seed=0)
+    envs.reset(seed=0)
+    state, states = env.get_state(), envs.unwrapped.get_state()
+    for entry in (np.nan, np.inf, "0.1", 1j):
+        action = np.zeros(69, dtype=np.asarray(entry).dtype)
+        action[5] = entry
+        with pytest.raises(ValueError, match="action"):
+            env.step(action)
+        with pytest.raises(ValueError, match="action"):
+            envs.step(np.stack([np.zeros(69), action]))
+    for entry in (np.inf, 1e11):
+        bad = state.copy()
+        bad[-1] = entry
+        with pytest.raises(ValueError, match="state"):
+            env.reset(options={"state": bad})
+        with pytest.raises(ValueError, match="state"):
+            envs.reset(options={"state": np.stack([state, bad])})
+    np.testing.assert_array_equal(env.get_state(), state)  # nothing was stepped or restored
+    np.testing.assert_array_equal(envs.unwrapped.get_state(), states)

@@ -96,13 +96,69 @@ def test_shape_errors():
         envs.reset(seed=[1, 2, 3])
 
 
-@pytest.mark.parametrize("id", [env_id("walker", "walk"), env_id("quadruped", "walk")])
-def test_diverging_copy_raises_physics_error(id):
-    single = gym.make(id).unwrapped
-    single.reset(seed=0)
-    state = single.get_state().copy()
-    state[len(state) // 2 :] = 1e30  # velocities MuJoCo cannot integrate
-    envs = gym.make_vec(id, num_envs=2)
-    envs.reset(options={"state": np.stack([single.get_state(), state])})
-    with pytest.raises(PhysicsError, match="BADQACC"):
-        envs.step(np.zeros(envs.action_space.shape, dtype=np.float32))
+DIVERGING = [env_id("pointmass_maze", "reach_top_left"), env_id("walker", "walk"), env_id("quadruped", "walk")]
+
+
+@pytest.mark.parametrize("id", DIVERGING)
+def test_diverging_copy_raises_and_rolls_every_copy_back(id):
+    envs = gym.make_vec(id, num_envs=3)
+    reference = gym.make_vec(id, num_envs=3)
+    envs.reset(seed=0)
+    reference.reset(seed=0)
+    actions = np.full(envs.action_space.shape, 0.3, dtype=np.float32)
+    envs.step(actions)
+    reference.step(actions)
+    before, counts = envs.unwrapped.get_state(), envs.unwrapped._step_count.copy()
+    envs.unwrapped.envs[1].physics.data.qvel[:] = 1e11  # a simulation that has diverged
+    planted = envs.unwrapped.get_state()
+    with pytest.raises(PhysicsError, match="copy 1"):
+        envs.step(actions)
+    np.testing.assert_array_equal(envs.unwrapped.get_state(), planted)  # nothing advanced, copy 1 as it was
+    np.testing.assert_array_equal(envs.unwrapped._step_count, counts)
+    envs.unwrapped.envs[1].physics.set_state(before[1])
+    envs.unwrapped.envs[1].physics.forward()
+    for _ in range(5):  # the rolled-back copies go on exactly as copies that never met the error
+        obs, rewards, *_ = envs.step(actions)
+        expected_obs, expected_rewards, *_ = reference.step(actions)
+        np.testing.assert_array_equal(obs[[0, 2]], expected_obs[[0, 2]])
+        np.testing.assert_array_equal(rewards[[0, 2]], expected_rewards[[0, 2]])
+
+
+@pytest.mark.parametrize("id", [env_id("pointmass_maze", "reach_top_left"), env_id("walker", "walk")])
+def test_single_env_rolls_back_a_diverging_step(id):
+    env = gym.make(id).unwrapped
+    env.reset(seed=0)
+    env.physics.data.qvel[:] = 1e11
+    planted = env.get_state()
+    with pytest.raises(PhysicsError, match="BADQVEL"):
+        env.step(np.zeros(env.action_space.shape))
+    np.testing.assert_array_equal(env.get_state(), planted)
+
+
+@pytest.mark.parametrize("value", [1e11, 1e39, np.inf])
+def test_restore_refuses_a_diverged_state(value):
+    env = gym.make(env_id("pointmass_maze", "reach_top_left"))
+    env.reset(seed=0)
+    state = env.unwrapped.get_state()
+    state[3] = value
+    with pytest.raises(ValueError, match=r"indices \[3\]"):
+        env.reset(options={"state": state})
+    envs = gym.make_vec(env_id("pointmass_maze", "reach_top_left"), num_envs=2)
+    with pytest.raises(ValueError, match=r"indices \[3\]"):
+        envs.reset(options={"state": np.stack([env.unwrapped.get_state(), state])})
+
+
+@pytest.mark.parametrize("bad", [{"num_envs": 2.5}, {"num_envs": "2"}, {"num_envs": True}, {"num_envs": 0}])
+def test_make_vec_refuses_a_bad_number_of_copies(bad):
+    with pytest.raises(ValueError, match="num_envs"):
+        gym.make_vec(env_id("walker", "walk"), **bad)
+
+
+def test_vector_reset_takes_numpy_seeds_and_refuses_others():
+    envs = gym.make_vec(env_id("walker", "walk"), num_envs=2)
+    first, _ = envs.reset(seed=np.int64(3))
+    again, _ = envs.reset(seed=3)
+    np.testing.assert_array_equal(first, again)
+    for bad in ("abc", 2.5, [1, "a"], [-1, 2]):
+        with pytest.raises(ValueError, match="seed"):
+            envs.reset(seed=bad)

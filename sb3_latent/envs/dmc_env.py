@@ -13,6 +13,8 @@ from shimmy.utils.dm_env import dm_env_step2gym_step
 
 from sb3_latent.envs.suite import check_action, make_physics_env
 
+NON_FINITE_OBSERVATION = "the observation holds entries beyond float32's range (the physics diverged)"
+
 
 def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
     """
@@ -20,8 +22,12 @@ def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
 
     :param observation: the task's observation dict
     :return: the flat observation
+    :raises control.PhysicsError: if an entry is not finite in float32
     """
-    return np.concatenate([np.asarray(value, dtype=np.float64).ravel() for value in observation.values()]).astype(np.float32)
+    flat = np.concatenate([np.asarray(value, dtype=np.float64).ravel() for value in observation.values()]).astype(np.float32)
+    if not np.isfinite(flat).all():
+        raise control.PhysicsError(f"{NON_FINITE_OBSERVATION}, at indices {np.flatnonzero(~np.isfinite(flat)).tolist()}")
+    return flat
 
 
 #: Task arguments that change the reward (pointmass's ``reach_margin``); ``start`` changes only the start states.
@@ -123,7 +129,16 @@ class DMCTaskEnv(DmControlCompatibilityV0):
 
         :param action: shape ``[action_dim]``, in [-1, 1]; a non-finite entry is a ``ValueError``
         :return: observation, reward, terminated (always False), truncated, info
+        :raises control.PhysicsError: if the physics diverges (a MuJoCo warning, or an observation
+            beyond float32's range); the env is then back in its state from before the step
         """
         action = check_action(action, self.action_space.shape)
-        obs, reward, terminated, truncated, info = dm_env_step2gym_step(self._env.step(action))
-        return flatten_observation(obs), float(reward), terminated, truncated, info
+        physics, before, step_count = self._env.physics, self._env.physics.get_state(), self._env._step_count
+        try:
+            obs, reward, terminated, truncated, info = dm_env_step2gym_step(self._env.step(action))
+            return flatten_observation(obs), float(reward), terminated, truncated, info
+        except control.PhysicsError as error:
+            with physics.reset_context():
+                physics.set_state(before)
+            self._env._step_count = step_count
+            raise control.PhysicsError(f"{error}; the env is back in its state from before this step") from error

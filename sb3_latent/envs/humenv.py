@@ -23,6 +23,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from sb3_latent.envs.suite import check_action, check_num_envs, check_state, copy_seeds, is_integer
+
 DOMAIN = "humenv"
 EPISODE_STEPS = 300
 OBS_DIM = 358
@@ -74,15 +76,6 @@ def _set_state(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) ->
     mujoco.mj_forward(model, data)
 
 
-def _check_state(state: Any, size: int) -> np.ndarray:
-    state = np.asarray(state, dtype=np.float64)
-    if state.shape != (size,):
-        raise ValueError(f"Expected a physics state of shape ({size},), got shape {state.shape}")
-    if not np.isfinite(state).all():
-        raise ValueError("the physics state has non-finite entries")
-    return state
-
-
 class HumEnvTaskEnv(gym.Env[np.ndarray, np.ndarray]):
     """One HumEnv reward task as a Gymnasium env with a flat float32 observation (358) and a
     float32 action Box(-1, 1, (69,)) (HumEnv's normalised PD targets, passed unchanged).
@@ -131,18 +124,15 @@ class HumEnvTaskEnv(gym.Env[np.ndarray, np.ndarray]):
         if state is None:
             self.humenv.reset(seed=seed)
         else:
-            _set_state(self.model, self.data, _check_state(state, self.state_size))
+            _set_state(self.model, self.data, check_state(state, self.state_size))
         return self._observation(), {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply one action (15 physics steps); never terminates.
 
-        :param action: shape ``[69]``, in [-1, 1].
+        :param action: shape ``[69]``, in [-1, 1]; a non-finite entry is a ``ValueError``.
         """
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"Expected an action of shape ({ACTION_DIM},), got shape {action.shape}")
-        obs, reward, _, _, _ = self.humenv.step(action)
+        obs, reward, _, _, _ = self.humenv.step(check_action(action, self.action_space.shape))
         return obs["proprio"].astype(np.float32), float(reward), False, False, {}
 
     def render(self) -> np.ndarray | None:
@@ -171,9 +161,7 @@ class HumEnvVectorEnv(VectorEnv):
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int, task: str, max_episode_steps: int = EPISODE_STEPS, **env_kwargs: Any) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
-        self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
+        self.num_envs, self.max_episode_steps = check_num_envs(num_envs), max_episode_steps
         self.envs = [HumEnvTaskEnv(task, **env_kwargs) for _ in range(num_envs)]
         self.state_size = self.envs[0].state_size
         self.single_observation_space = self.envs[0].observation_space
@@ -200,16 +188,8 @@ class HumEnvVectorEnv(VectorEnv):
         :param seed: one seed (copy ``i`` gets ``seed + i``) or one per copy.
         :param options: ``{"state": states}``, shape ``[num_envs, state_size]``.
         """
-        super().reset(seed=seed if isinstance(seed, int) or seed is None else None)
-        seeds = (
-            [None] * self.num_envs
-            if seed is None
-            else [seed + i for i in range(self.num_envs)]
-            if isinstance(seed, int)
-            else list(seed)
-        )
-        if len(seeds) != self.num_envs:
-            raise ValueError(f"Expected {self.num_envs} seeds, got {len(seeds)}")
+        seeds = copy_seeds(seed, self.num_envs)
+        super().reset(seed=seeds[0] if is_integer(seed) else None)
         states = None if options is None else options.get("state")
         if states is not None:
             states = np.asarray(states, dtype=np.float64)
@@ -217,14 +197,16 @@ class HumEnvVectorEnv(VectorEnv):
                 raise ValueError(
                     f"Expected physics states of shape ({self.num_envs}, {self.state_size}), got shape {states.shape}"
                 )
+            states = np.stack([check_state(row, self.state_size) for row in states])  # all checked before any copy resets
         obs = [self._reset_one(i, seeds[i], None if states is None else states[i]) for i in range(self.num_envs)]
         return np.stack(obs), {}
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Step every copy (copies whose episode ended last step are reset instead)."""
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != self.action_space.shape:
-            raise ValueError(f"Expected actions of shape {self.action_space.shape}, got shape {actions.shape}")
+        """Step every copy (copies whose episode ended last step are reset instead).
+
+        :param actions: shape ``[num_envs, 69]``; a non-finite entry is a ``ValueError`` (also in a copy that restarts).
+        """
+        actions = check_action(actions, self.action_space.shape)
         obs = np.empty(self.observation_space.shape, dtype=np.float32)
         rewards = np.zeros(self.num_envs)
         restarting = self._needs_reset.copy()

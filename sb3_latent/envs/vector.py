@@ -12,8 +12,16 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sb3_latent.envs import pointmass
-from sb3_latent.envs.dmc_env import flatten_observation
-from sb3_latent.envs.suite import EPISODE_STEPS, check_action, check_state, make_physics_env
+from sb3_latent.envs.dmc_env import NON_FINITE_OBSERVATION, flatten_observation
+from sb3_latent.envs.suite import (
+    EPISODE_STEPS,
+    check_action,
+    check_num_envs,
+    check_state,
+    copy_seeds,
+    is_integer,
+    make_physics_env,
+)
 
 
 def physics_stepper(physics: engine.Physics, n_sub_steps: int) -> Callable[[], None]:
@@ -44,12 +52,23 @@ def physics_stepper(physics: engine.Physics, n_sub_steps: int) -> Callable[[], N
         if n_sub_steps > 1:
             mujoco.mj_step(model, data, n_sub_steps - 1)
         mujoco.mj_step1(model, data)
-        raised = warnings > before
-        if raised.any():
-            names = [name for name, new in zip(mujoco.mjtWarning.__members__, raised, strict=False) if new]
-            raise control.PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
+        raise_new_warnings(warnings, before)
 
     return step
+
+
+def raise_new_warnings(warnings: np.ndarray, before: np.ndarray) -> None:
+    """
+    Raise dm_control's :class:`~dm_control.rl.control.PhysicsError` if MuJoCo raised a warning
+    (a diverging simulation: bad qacc, qpos or qvel) since ``before`` was copied.
+
+    :param warnings: ``data.warning.number`` of a MuJoCo data (a live view)
+    :param before: its copy from before the step
+    """
+    raised = warnings > before
+    if raised.any():
+        names = [name for name, new in zip(mujoco.mjtWarning.__members__, raised, strict=False) if new]
+        raise control.PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
 
 
 class DMCVectorEnv(VectorEnv):
@@ -65,6 +84,10 @@ class DMCVectorEnv(VectorEnv):
     Autoreset follows Gymnasium's ``NEXT_STEP`` mode: the step after a copy's episode ends
     resets that copy, returning its first observation with reward 0 and no termination or
     truncation (its action is ignored). Episodes only end in truncation.
+
+    A copy whose physics diverges (a MuJoCo warning, or an observation that overflows float32)
+    makes ``step`` raise dm_control's :class:`~dm_control.rl.control.PhysicsError`, naming the
+    copy, after every copy is put back in its state from before that step (step counts unchanged).
 
     ``reset(seed=s)`` seeds copy ``i`` with ``s + i``, so that it starts where a single env
     reset with that seed does; ``reset(options={"state": states})`` starts every copy from a
@@ -87,9 +110,7 @@ class DMCVectorEnv(VectorEnv):
         max_episode_steps: int = EPISODE_STEPS,
         **task_kwargs: Any,
     ) -> None:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
-        self.num_envs = num_envs
+        self.num_envs = check_num_envs(num_envs)
         self.domain, self.task_name = domain, task
         self.max_episode_steps = max_episode_steps
         self.envs = [make_physics_env(domain, task, **task_kwargs) for _ in range(num_envs)]
@@ -108,6 +129,7 @@ class DMCVectorEnv(VectorEnv):
             self._qpos = [data.qpos for _, data in self._mj]
             self._qvel = [data.qvel for _, data in self._mj]
             self._ctrl = [data.ctrl for _, data in self._mj]
+            self._warnings = [data.warning.number for _, data in self._mj]
             self._reward_fn = self.envs[0].task.reward_fn
         else:
             self._physics_steps = [physics_stepper(env.physics, env.n_sub_steps) for env in self.envs]
@@ -133,14 +155,11 @@ class DMCVectorEnv(VectorEnv):
         :param options: ``{"state": states}`` to start from physics states, shape ``[num_envs, state_size]``
         :return: observations ``[num_envs, obs_size]`` and an (empty) info dict
         """
-        super().reset(seed=seed if isinstance(seed, int) or seed is None else None)
-        if seed is not None:
-            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"Expected {self.num_envs} seeds, got {len(seeds)}")
-            for env, env_seed in zip(self.envs, seeds, strict=False):
-                if env_seed is not None:
-                    env.task._random = np.random.RandomState(env_seed)
+        seeds = copy_seeds(seed, self.num_envs)
+        super().reset(seed=seeds[0] if is_integer(seed) else None)
+        for env, env_seed in zip(self.envs, seeds, strict=False):
+            if env_seed is not None:
+                env.task._random = np.random.RandomState(env_seed)
         states = None if options is None else options.get("state")
         if states is None:
             obs = [self._reset_one(i) for i in range(self.num_envs)]
@@ -164,10 +183,17 @@ class DMCVectorEnv(VectorEnv):
         """
         actions = check_action(actions, self.action_space.shape)
         restarting = self._needs_reset.copy()
-        if self._batched_pointmass:
-            obs, rewards = self._step_pointmass(actions, restarting)
-        else:
-            obs, rewards = self._step_physics(actions, restarting)
+        before = self.get_state()
+        try:
+            if self._batched_pointmass:
+                obs, rewards = self._step_pointmass(actions, restarting)
+            else:
+                obs, rewards = self._step_physics(actions, restarting)
+        except control.PhysicsError as error:
+            for index in np.flatnonzero(~restarting):
+                with self.envs[index].physics.reset_context() as physics:
+                    physics.set_state(before[index])
+            raise control.PhysicsError(f"{error}; every copy is back in its state from before this step") from error
         for index in np.flatnonzero(restarting):
             obs[index] = self._reset_one(index)
             rewards[index] = 0.0
@@ -179,11 +205,20 @@ class DMCVectorEnv(VectorEnv):
     def _step_pointmass(self, actions: np.ndarray, skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         for i, (model, data) in enumerate(self._mj):
             if not skip[i]:
+                before = self._warnings[i].copy()
                 self._ctrl[i][:] = actions[i]
                 mujoco.mj_step(model, data)
+                try:
+                    raise_new_warnings(self._warnings[i], before)
+                except control.PhysicsError as error:
+                    raise control.PhysicsError(f"copy {i}: {error}") from error
         position, velocity = np.stack(self._qpos), np.stack(self._qvel)
         rewards = self._reward_fn(position, velocity, actions)
-        return np.concatenate([position, velocity], axis=1).astype(np.float32), rewards
+        obs = np.concatenate([position, velocity], axis=1).astype(np.float32)
+        overflowed = ~np.isfinite(obs).all(axis=1)
+        if overflowed.any():
+            raise control.PhysicsError(f"copy {np.flatnonzero(overflowed)[0]}: {NON_FINITE_OBSERVATION}")
+        return obs, rewards
 
     def _step_physics(self, actions: np.ndarray, skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.zeros(self.observation_space.shape, dtype=np.float32)
@@ -193,11 +228,14 @@ class DMCVectorEnv(VectorEnv):
                 continue
             # What control.Environment.step does, without its TimeStep bookkeeping.
             physics, task = env.physics, env.task
-            task.before_step(actions[i], physics)
-            self._physics_steps[i]()
-            task.after_step(physics)
-            rewards[i] = task.get_reward(physics)
-            obs[i] = flatten_observation(task.get_observation(physics))
+            try:
+                task.before_step(actions[i], physics)
+                self._physics_steps[i]()
+                task.after_step(physics)
+                rewards[i] = task.get_reward(physics)
+                obs[i] = flatten_observation(task.get_observation(physics))
+            except control.PhysicsError as error:
+                raise control.PhysicsError(f"copy {i}: {error}") from error
         return obs, rewards
 
     def close_extras(self, **kwargs: Any) -> None:
