@@ -50,3 +50,34 @@ def check_learning_rate(owner: str, rate: Any, progress_remaining: float) -> Non
             f"{owner}: the learning-rate schedule gives {rate!r} at progress remaining {progress_remaining:.3f}: "
             "expected a finite rate >= 0"
         )
+
+
+def check_seed(owner: str, seed: Any) -> None:
+    """Raise a ``TypeError`` or ``ValueError`` unless ``seed`` is ``None`` or an int in [0, 2**32)
+    (what numpy's and torch's generators take).
+
+    :param owner: the algorithm (named in the message).
+    :param seed: the seed.
+    """
+    if seed is None:
+        return
+    check_argument_types(owner, ints={"seed": seed})
+    if not 0 <= seed < 2**32:
+        raise ValueError(f"{owner}: seed={seed!r}: expected an int in [0, 2**32)")
+
+
+def check_total_timesteps(owner: str, total_timesteps: Any) -> int:
+    """``learn``'s ``total_timesteps`` as an int >= 0: a whole float such as ``1e4`` is taken as
+    that int, anything else (``2.5``, the string ``"100"``, which would fail deep inside SB3) is
+    a ``TypeError`` or ``ValueError``.
+
+    :param owner: the algorithm (named in the message).
+    :param total_timesteps: the argument.
+    :return: it, as an int
+    """
+    if isinstance(total_timesteps, float | np.floating) and float(total_timesteps).is_integer():
+        total_timesteps = int(total_timesteps)
+    check_argument_types(owner, ints={"total_timesteps": total_timesteps})
+    if total_timesteps < 0:
+        raise ValueError(f"{owner}: total_timesteps={total_timesteps!r}: expected >= 0")
+    return int(total_timesteps)

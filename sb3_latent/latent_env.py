@@ -18,6 +18,7 @@ from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, RecordEpisodeS
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.nn import check_latents
 from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
 from sb3_latent.envs import DMCTaskEnv, domains_with_envs, env_id, parse_env_id, reward_kwargs, task_names
@@ -189,7 +190,7 @@ class BFMLatentEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"action has shape {action.shape}, expected {self.action_space.shape}: "
                 f"a latent of the BFM's z_dim {self.bfm.z_dim}"
             )
-        z = self.bfm.project_z(action)
+        z = self.bfm.project_z(check_latents(torch.as_tensor(action), name="action (a latent)"))
         env_action = self.bfm.act(self._obs[None], z, deterministic=True)[0].cpu().numpy()
         if self.action_noise > 0:
             noise = self.np_random.normal(0.0, self.action_noise, size=env_action.shape)

@@ -8,12 +8,16 @@ is the zoo's. Every algorithm has an optuna sampler for ``-optimize``.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, NoReturn
+from unittest import mock
 
 import optuna
+import rl_zoo3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
@@ -119,8 +123,11 @@ def _check_env_kind(argv: list[str]) -> None:
     TD3-z, train plain TD3 on the env actions. An env-action algorithm given a latent id: the
     zoo wraps it in a VecEnv, which those algorithms refuse with a less direct message."""
     algo, env = _flag_value(argv, "--algo"), _flag_value(argv, "--env")
-    if algo not in algorithms() or env is None:
+    if algo not in algorithms() or any(arg in ("-h", "--help") for arg in argv):
         return
+    if env is None:  # rl-zoo3 would fall back on CartPole-v1
+        kind = "-latent-v0" if algo in LATENT_ACTION_ALGOS else "-v0"
+        raise SystemExit(f"--algo {algo} needs --env: an id 'sb3_latent/<domain>-<task>{kind}'")
     latent_id = env.endswith("-latent-v0")
     if algo in LATENT_ACTION_ALGOS and not latent_id:
         raise SystemExit(
@@ -132,6 +139,18 @@ def _check_env_kind(argv: list[str]) -> None:
             f"--algo {algo} acts with env actions: it runs on the task env 'sb3_latent/<domain>-<task>-v0' "
             f"(its BFM: -params bfm:\"'<checkpoint or shipped name>'\", default the domain's shipped model), got --env {env}"
         )
+
+
+def _raised_in_rl_zoo3(traceback: TracebackType) -> bool:
+    """Whether the innermost frame of ``traceback`` is rl-zoo3's code."""
+    while traceback.tb_next is not None:
+        traceback = traceback.tb_next
+    return Path(traceback.tb_frame.f_code.co_filename).resolve().is_relative_to(Path(rl_zoo3.__file__).resolve().parent)
+
+
+def _one_line_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    """rl-zoo3's parser on a bad argument: the message alone (argparse prints the 25-line usage first)."""
+    raise SystemExit(f"{message} (see --help)")
 
 
 def _with_default_config(argv: list[str]) -> list[str]:
@@ -160,6 +179,12 @@ def run_zoo_script(script: Callable[[], None], default_config: bool = True) -> N
     def run() -> None:
         _check_env_kind(argv)
         sys.argv = [sys.argv[0], *(_with_default_config(argv) if default_config else argv)]
-        script()
+        with mock.patch.object(argparse.ArgumentParser, "error", _one_line_error):
+            try:
+                script()
+            except AssertionError as error:  # rl-zoo3 checks its input with asserts (a missing folder or model)
+                if error.__traceback__ is None or not _raised_in_rl_zoo3(error.__traceback__):
+                    raise
+                raise SystemExit(str(error) or "rl-zoo3 refused the arguments") from error
 
     exit_on_bad_input(run, command_name(), debug)

@@ -116,6 +116,10 @@ BAD_TD3 = [
     ("policy_delay", 0),
     ("target_policy_noise", -1.0),
     ("target_noise_clip", float("inf")),
+    ("train_freq", 0),
+    ("train_freq", (0, "episode")),
+    ("gradient_steps", 0),
+    ("gradient_steps", -3),
 ]
 
 

@@ -226,10 +226,23 @@ def test_envs_refuse_non_finite_actions_and_states(domain, batched):
     env.close()
 
 
-def test_a_nan_latent_scores_no_return(tiny_fb_path):
+@pytest.mark.parametrize(("entry", "refusal"), [(float("nan"), "non-finite"), (0.0, "norm")])
+def test_a_latent_off_the_sphere_scores_no_return(tiny_fb_path, entry, refusal):
     bfm = load_bfm(tiny_fb_path)
-    with pytest.raises(ValueError, match="action"):
-        evaluate_latents(bfm, TASK, torch.full((bfm.z_dim,), float("nan")), n_episodes=2)
+    z = torch.full((bfm.z_dim,), entry)
+    with pytest.raises(ValueError, match=refusal):
+        evaluate_latents(bfm, TASK, z, n_episodes=2)
+    many = bfm.sample_z(2)
+    many[1] = z
+    with pytest.raises(ValueError, match=rf"{refusal}.*row\(s\) \[1\]"):
+        evaluate_latents(bfm, TASK, many, n_episodes=2)
+    env = BFMLatentEnv(gym.make(TASK), bfm=bfm)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=refusal):
+        env.step(z.numpy())
+    for bad in (0, 2.5, "2"):
+        with pytest.raises(ValueError, match="n_episodes"):
+            evaluate_latents(bfm, TASK, bfm.sample_z(1)[0], n_episodes=bad)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["single", "batched"])

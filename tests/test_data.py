@@ -180,6 +180,20 @@ def test_nonzero_first_action_and_nonfinite(tmp_path: Path) -> None:
         read_episode(save_raw(tmp_path / "t_1_5.npz", **arrays))
 
 
+@pytest.mark.parametrize(("key", "value"), [("discount", 2.0), ("discount", -1.0), ("action", 5.0), ("action", -1.5)])
+def test_values_outside_their_range_are_refused(tmp_path: Path, key: str, value: float) -> None:
+    arrays = raw_arrays(make_episode())
+    arrays[key] = arrays[key].copy()
+    arrays[key][4] = value
+    path = save_raw(tmp_path / "t_0_5.npz", **arrays)
+    saved = path.read_bytes()
+    with pytest.raises(DatasetError, match=rf"t_0_5\.npz: '{key}' row 4 .*outside"):
+        read_episode(path)
+    with pytest.raises(DatasetError, match=key):
+        load_transitions(tmp_path)
+    assert path.read_bytes() == saved
+
+
 def test_widths_differ_between_episodes(tmp_path: Path) -> None:
     write_episode(tmp_path, make_episode(obs_dim=3), idx=0, timestamp="t")
     write_episode(tmp_path, make_episode(obs_dim=4), idx=1, timestamp="t")

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from unittest import mock
 
+import numpy as np
 import pytest
 import torch
 
@@ -119,10 +120,24 @@ def test_bad_arguments_are_named(dataset, tmp_path):
         train(dataset, tmp_path / "b", 10, "--set", "nope=1")
     with pytest.raises(SystemExit, match="batch_size=1e3: batch_size takes a int"):
         train(dataset, tmp_path / "c", 10, "--set", "batch_size=1e3")
+    with pytest.raises(SystemExit, match="hidden_dim|parameters.*GiB"):  # 1e10 parameters: refused before any is allocated
+        train(dataset, tmp_path / "big", 10, "--set", "hidden_dim=3000000")
+    with pytest.raises(SystemExit, match="batch_size=100000000: larger than the dataset"):
+        train(dataset, tmp_path / "big", 10, "--set", "batch_size=100000000")
+    assert not (tmp_path / "big").exists()
     with pytest.raises(SystemExit, match="--resume: .*does not exist"):
         train(dataset, tmp_path / "typo", 10, "--resume")
     with pytest.raises(SystemExit, match="observations have 4 dims, expected 24 for domain walker"):
         main(["--model", "fb", "--domain", "walker", "--dataset", str(dataset), "--steps", "10", "--out", str(tmp_path / "d")])
+    wide = tmp_path / "wide"  # the pointmass episodes with 5-wide physics states (pointmass has 4)
+    for file in sorted(dataset.glob("*.npz")):
+        arrays = dict(np.load(file))
+        arrays["physics"] = np.concatenate([arrays["physics"], np.zeros((len(arrays["physics"]), 1))], axis=1)
+        wide.mkdir(exist_ok=True)
+        np.savez(wide / file.name, **arrays)
+    with pytest.raises(SystemExit, match="physics states have 5 dims, expected 4 for domain pointmass_maze"):
+        train(wide, tmp_path / "e", 10)
+    assert not (tmp_path / "e").exists() or not any((tmp_path / "e").iterdir())
     # A bad --device is named before the dataset is read (this one does not exist).
     missing = [
         "--model",

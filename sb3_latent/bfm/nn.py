@@ -19,6 +19,33 @@ def project_to_sphere(x: torch.Tensor) -> torch.Tensor:
     return math.sqrt(x.shape[-1]) * F.normalize(x, dim=-1)
 
 
+#: The norm below which a latent has no direction to project onto the sphere (``F.normalize``'s eps).
+MIN_LATENT_NORM = 1e-12
+
+
+def check_latents(z: torch.Tensor, name: str = "z") -> torch.Tensor:
+    """
+    Refuse latents that :func:`project_to_sphere` cannot map to a point of the sphere: a
+    non-finite entry, or a norm below :data:`MIN_LATENT_NORM` (the zero vector would run
+    ``pi_0``, off the sphere).
+
+    :param z: ``[d]`` or ``[n, d]``
+    :param name: what to call it in the error
+    :return: ``z``
+    """
+    rows = z.reshape(-1, z.shape[-1])
+    bad = ~torch.isfinite(rows).all(dim=-1)
+    if bad.any():
+        raise ValueError(f"{name} holds non-finite entries (row(s) {torch.nonzero(bad).flatten().tolist()})")
+    small = rows.norm(dim=-1) < MIN_LATENT_NORM
+    if small.any():
+        raise ValueError(
+            f"{name} has norm below {MIN_LATENT_NORM:g} (row(s) {torch.nonzero(small).flatten().tolist()}): "
+            "no direction to project onto the latent sphere"
+        )
+    return z
+
+
 def project_to_cap(z: torch.Tensor, center: torch.Tensor, min_cos: float) -> torch.Tensor:
     """The point of the sqrt(d) sphere closest to ``z`` whose cosine similarity to ``center`` is
     at least ``min_cos``: ``z`` projected onto the sphere if it is inside that cap, else the

@@ -173,18 +173,61 @@ def load_dataset(folders: list[str], max_episodes: int | None, domain: str | Non
     parts = [load_transitions(folder, max_episodes=max_episodes) for folder in folders]
     if domain is not None:
         env = gym.make(env_id(domain, TASKS[domain][0]))
-        expected = {"observation": env.observation_space.shape[0], "action": env.action_space.shape[0]}
+        expected = {
+            "observation": env.observation_space.shape[0],
+            "action": env.action_space.shape[0],
+            "physics": env.unwrapped.state_size,
+        }
         env.close()
     else:
-        expected = {"observation": parts[0].observation.shape[1], "action": parts[0].action.shape[1]}
+        expected = {name: getattr(parts[0], name).shape[1] for name in ("observation", "action", "physics")}
     for folder, part in zip(folders, parts, strict=False):
         for name, width in expected.items():
             if getattr(part, name).shape[1] != width:
+                label = name.replace("physics", "physics state")
                 raise SystemExit(
-                    f"--dataset {folder}: {name}s have {getattr(part, name).shape[1]} dims, expected {width}"
+                    f"--dataset {folder}: {label}s have {getattr(part, name).shape[1]} dims, expected {width}"
                     + (f" for domain {domain}" if domain else f" as in {folders[0]}")
                 )
     return {field.name: np.concatenate([getattr(p, field.name) for p in parts]) for field in dataclasses.fields(parts[0])}
+
+
+#: Bytes of training state per model parameter: the online, target and averaged weights, the
+#: gradient and Adam's two moments, in float32.
+TRAINING_BYTES_PER_PARAMETER = 6 * 4
+#: Bytes of activations per batch row and network output (a bias entry): the online and target
+#: passes and their gradients, in float32, with room for the losses' temporaries.
+ACTIVATION_BYTES_PER_OUTPUT = 8 * 4
+
+
+def _available_memory() -> int:
+    """Bytes of memory this process can still take (``MemAvailable``; the physical memory where it is not reported)."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _check_size(model_cls: type[BaseBFM], config: Any, replay: OfflineReplay) -> None:
+    """Refuse a ``--set`` that cannot train here, before anything is allocated: a batch larger
+    than the dataset, or sizes whose weights, optimiser state and batch activations (estimated
+    from the networks built on PyTorch's meta device, which allocates nothing) exceed the memory
+    available."""
+    if config.batch_size > len(replay):
+        raise SystemExit(f"--set batch_size={config.batch_size}: larger than the dataset's {len(replay)} transitions")
+    with torch.device("meta"):
+        named = list(model_cls(replay.obs_dim, replay.action_dim, config).named_parameters())
+    parameters = sum(p.numel() for _, p in named)
+    outputs = sum(p.numel() for name, p in named if name.endswith("bias"))
+    needed = parameters * TRAINING_BYTES_PER_PARAMETER + config.batch_size * outputs * ACTIVATION_BYTES_PER_OUTPUT
+    available = _available_memory()
+    if needed > available:
+        raise SystemExit(
+            f"--set: these sizes (hidden_dim {getattr(config, 'hidden_dim', '?')}, z_dim {config.z_dim}, batch_size "
+            f"{config.batch_size}) make {parameters:.3g} parameters and need about {needed / 2**30:.1f} GiB to train; "
+            f"{available / 2**30:.1f} GiB are available"
+        )
 
 
 def _set_aside_rows_after(eval_file: Path, updates: int) -> None:
@@ -431,6 +474,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
             model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
     else:
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
+        _check_size(model_cls, config, replay)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
         trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
     # A resumed run or a continuation keeps the inference buffer (and so the z_r) of the model it goes on from.

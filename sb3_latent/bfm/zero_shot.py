@@ -10,8 +10,10 @@ import numpy as np
 import torch
 
 from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.nn import check_latents
 from sb3_latent.envs import parse_env_id, relabel
 from sb3_latent.envs import reward_kwargs as env_reward_kwargs
+from sb3_latent.envs.suite import is_integer
 
 
 def _env_id(env: str | gym.Env) -> str:
@@ -75,6 +77,8 @@ def evaluate_latents(
     :param z: one latent ``[d]`` used for every episode, or one per episode ``[n_episodes, d]``.
     :return: the episode returns, shape ``[n_episodes]``.
     """
+    if not is_integer(n_episodes) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
     z = torch.as_tensor(z, dtype=torch.float32)
     if z.shape not in ((bfm.z_dim,), (n_episodes, bfm.z_dim)):
         raise ValueError(
@@ -83,6 +87,7 @@ def evaluate_latents(
         )
     if env_id.endswith("-latent-v0"):
         raise ValueError(f"{env_id} is a latent env: pi_z runs on its task env, {env_id.replace('-latent-v0', '-v0')}")
+    check_latents(z)
     envs = gym.make_vec(env_id, num_envs=n_episodes, **(env_kwargs or {}))
     try:
         bfm.check_spaces(envs.single_observation_space, envs.single_action_space, source=type(bfm).__name__)

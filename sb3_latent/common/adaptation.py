@@ -32,7 +32,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
-from sb3_latent.arguments import check_argument_types, check_learning_rate
+from sb3_latent.arguments import check_argument_types, check_learning_rate, check_seed, check_total_timesteps
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.checkpoint import CheckpointError, checked_fingerprint
 from sb3_latent.bfm.pretrained import resolve_bfm
@@ -123,6 +123,7 @@ class CheckedTD3Mixin(PickleFreeOffPolicyMixin):
         """Refuse TD3 values that would silently break adaptation (SB3 checks none of them);
         run by :meth:`_setup_model`."""
         owner = type(self).__name__
+        check_seed(owner, self.seed)  # type: ignore[attr-defined]
         gamma, tau = self.gamma, self.tau  # type: ignore[attr-defined]
         check_argument_types(
             owner,
@@ -140,6 +141,13 @@ class CheckedTD3Mixin(PickleFreeOffPolicyMixin):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{owner}: {name}={value!r}: expected a finite value >= 0")
+        train_freq = self.train_freq  # type: ignore[attr-defined]
+        frequency = train_freq[0] if isinstance(train_freq, tuple) else train_freq  # an int, (n, unit) or SB3's TrainFreq
+        if isinstance(frequency, int | np.integer) and not isinstance(frequency, bool) and frequency < 1:
+            raise ValueError(f"{owner}: train_freq={train_freq!r}: expected at least 1 step or episode between updates")
+        gradient_steps = self.gradient_steps  # type: ignore[attr-defined]
+        if isinstance(gradient_steps, int | np.integer) and (gradient_steps == 0 or gradient_steps < -1):
+            raise ValueError(f"{owner}: gradient_steps={gradient_steps!r}: expected >= 1, or -1 (as many as steps collected)")
 
     def _update_learning_rate(self, optimizers: Any) -> None:
         """SB3's, refusing a schedule that gives a negative or non-finite rate (it would be followed)."""
@@ -150,6 +158,11 @@ class CheckedTD3Mixin(PickleFreeOffPolicyMixin):
     def _setup_model(self) -> None:
         self._check_hyperparameters()
         super()._setup_model()  # type: ignore[misc]
+
+    def _setup_learn(self, total_timesteps: int, *args: Any, **kwargs: Any) -> tuple[int, Any]:
+        """SB3's, refusing a ``total_timesteps`` that is not a whole number >= 0."""
+        total_timesteps = check_total_timesteps(type(self).__name__, total_timesteps)
+        return super()._setup_learn(total_timesteps, *args, **kwargs)  # type: ignore[misc]
 
 
 class BFMAdaptationMixin(CheckedTD3Mixin):
@@ -300,14 +313,30 @@ class BFMAdaptationMixin(CheckedTD3Mixin):
             super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
             return
         self.nonfinite_dropped_transitions += 1
+        overflow = ""
+        if np.isinf(reward).any():
+            overflow = " (SB3's VecEnv stores rewards in float32: one beyond 3.4e38 arrives as inf)"
         warnings.warn(
             f"{type(self).__name__}: a step with a non-finite observation, action or reward (rewards "
-            f"{np.asarray(reward).tolist()}) is not stored in the replay buffer ({self.nonfinite_dropped_transitions} so far)",
+            f"{np.asarray(reward).tolist()}{overflow}) is not stored in the replay buffer "
+            f"({self.nonfinite_dropped_transitions} so far)",
             stacklevel=2,
         )
         self._last_obs = new_obs  # what SB3's _store_transition leaves behind, without the transition
         if normalizer is not None:
             self._last_original_obs = normalizer.get_original_obs()
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> Any:
+        """SB3's; an empty replay buffer once updates are due (every step so far dropped as
+        non-finite) is a ``FloatingPointError`` rather than SB3's crash on sampling it."""
+        rollout = super().collect_rollouts(*args, **kwargs)  # type: ignore[misc]
+        buffer = self.replay_buffer  # type: ignore[attr-defined]
+        if buffer.size() == 0 and self.nonfinite_dropped_transitions and self.num_timesteps > self.learning_starts:  # type: ignore[attr-defined]
+            raise FloatingPointError(
+                f"{type(self).__name__}: every step so far ({self.nonfinite_dropped_transitions}) had a non-finite "
+                "observation, action or reward: the replay buffer is empty when updates are due, nothing to learn from"
+            )
+        return rollout
 
     def _record_adaptation(self) -> None:
         """``adaptation/cos_sim_zr`` (cosine of the acting latent z to z_r), ``adaptation/z_norm``

@@ -10,8 +10,9 @@ physics state at ``observation[i]``. Stored rewards are not to be trusted: relab
 
 Files are always read with ``allow_pickle=False``. Anything that does not fit the layout
 raises :class:`DatasetError` naming the file and what is wrong: nothing is skipped. A
-non-finite value is such an error; a finite one beyond :data:`OUTLIER_MAGNITUDE` (no state
-of the 19 tasks comes near it) is loaded with a warning that names the file, the key and the row.
+non-finite value, a discount outside [0, 1] and an action outside [-1, 1] are such errors; a
+finite value beyond :data:`OUTLIER_MAGNITUDE` (no state of the 19 tasks comes near it) is
+loaded with a warning that names the file, the key and the row.
 """
 
 import datetime
@@ -45,6 +46,11 @@ EPISODE_KEYS = ("observation", "action", "reward", "discount", "physics")
 #: Magnitude beyond which a finite observation, action or physics entry is an outlier: one
 #: such entry is enough to make a model's losses overflow.
 OUTLIER_MAGNITUDE = 1e6
+
+#: The range of a stored discount (1 goes on, 0 ends the episode).
+DISCOUNT_RANGE = (0.0, 1.0)
+#: The range of a stored action: the action space of every env of this package (DMC and HumEnv).
+ACTION_RANGE = (-1.0, 1.0)
 
 # Our domain names that ExoRL spells differently.
 _EXORL_DOMAINS = {"pointmass_maze": "point_mass_maze"}
@@ -170,6 +176,17 @@ def _check_episode(episode: Episode, where: str, expected_length: int | None = N
         if not np.all(np.isfinite(value)):
             bad_row = int(np.argmax(~np.isfinite(value.reshape(n_rows, -1)).all(axis=1)))
             raise DatasetError(f"{where}: '{key}' holds non-finite values (first at row {bad_row})")
+    for key, (low, high), meaning in (
+        ("discount", DISCOUNT_RANGE, "a discount"),
+        ("action", ACTION_RANGE, "the action space of every env of this package"),
+    ):
+        outside = ((arrays[key] < low) | (arrays[key] > high)).reshape(n_rows, -1).any(axis=1)
+        if outside.any():
+            row = int(np.argmax(outside))
+            raise DatasetError(
+                f"{where}: '{key}' row {row} holds {arrays[key][row]}, outside [{low:g}, {high:g}] ({meaning})"
+                + (f" and {int(outside.sum()) - 1} more row(s)" if outside.sum() > 1 else "")
+            )
     return Episode(**arrays)
 
 

@@ -9,7 +9,6 @@ The start states, observations and actions are those of the domain's built-in ta
 from __future__ import annotations
 
 import dataclasses
-import math
 import numbers
 import re
 from collections.abc import Callable, Sequence
@@ -32,6 +31,9 @@ BatchedReward = Callable[[np.ndarray, np.ndarray], np.ndarray]
 _NAME = re.compile(r"[A-Za-z0-9_]+")
 #: Rows of a relabelled batch on which a batched reward is checked against the reward.
 _CHECKED_ROWS = 8
+#: The largest reward magnitude taken: rewards are stored and regressed in float32, where a larger one is inf.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+FLOAT32_RANGE = "within float32's range (|r| <= 3.4e38), in which rewards are stored"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,8 +77,8 @@ class RegisteredTask:
                 f"{self.id}: its reward returned {value!r} ({type(value).__name__}) at {where}, expected a real number"
             )
         number = float(array.reshape(()))
-        if not math.isfinite(number):
-            raise ValueError(f"{self.id}: its reward returned {number} at {where}, expected a finite number")
+        if not abs(number) <= FLOAT32_MAX:  # refuses NaN too
+            raise ValueError(f"{self.id}: its reward returned {number} at {where}, expected a finite number {FLOAT32_RANGE}")
         return number
 
     def relabel(self, physics: mujoco.Physics, physics_states: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -119,11 +121,11 @@ class RegisteredTask:
                 f"{self.id}: its batched reward returned shape {rewards.shape} and dtype {rewards.dtype} on {where}, "
                 f"expected real numbers of shape ({len(physics_states)},)"
             )
-        bad = np.flatnonzero(~np.isfinite(rewards))
+        bad = np.flatnonzero(~(np.abs(rewards) <= FLOAT32_MAX))
         if len(bad):
             raise ValueError(
                 f"{self.id}: its batched reward returned {rewards[bad[0]]} on row {bad[0]} of the relabelled states "
-                f"({len(bad)} rows not finite), expected finite numbers"
+                f"({len(bad)} rows not finite), expected finite numbers {FLOAT32_RANGE}"
             )
         return rewards.astype(np.float64)
 

@@ -52,23 +52,17 @@ def physics_stepper(physics: engine.Physics, n_sub_steps: int) -> Callable[[], N
         if n_sub_steps > 1:
             mujoco.mj_step(model, data, n_sub_steps - 1)
         mujoco.mj_step1(model, data)
-        raise_new_warnings(warnings, before)
+        raised = warnings > before
+        if raised.any():
+            raise control.PhysicsError(warning_message(raised))
 
     return step
 
 
-def raise_new_warnings(warnings: np.ndarray, before: np.ndarray) -> None:
-    """
-    Raise dm_control's :class:`~dm_control.rl.control.PhysicsError` if MuJoCo raised a warning
-    (a diverging simulation: bad qacc, qpos or qvel) since ``before`` was copied.
-
-    :param warnings: ``data.warning.number`` of a MuJoCo data (a live view)
-    :param before: its copy from before the step
-    """
-    raised = warnings > before
-    if raised.any():
-        names = [name for name, new in zip(mujoco.mjtWarning.__members__, raised, strict=False) if new]
-        raise control.PhysicsError(f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
+def warning_message(raised: np.ndarray) -> str:
+    """dm_control's message for the MuJoCo warnings (bad qacc, qpos, qvel...) flagged in ``raised``, one flag per warning."""
+    names = [name for name, new in zip(mujoco.mjtWarning.__members__, raised, strict=False) if new]
+    return f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
 
 
 class DMCVectorEnv(VectorEnv):
@@ -131,11 +125,14 @@ class DMCVectorEnv(VectorEnv):
             self._ctrl = [data.ctrl for _, data in self._mj]
             self._warnings = [data.warning.number for _, data in self._mj]
             self._reward_fn = self.envs[0].task.reward_fn
+            assert self.state_size == self._qpos[0].size + self._qvel[0].size, "pointmass has no actuator state"
         else:
             self._physics_steps = [physics_stepper(env.physics, env.n_sub_steps) for env in self.envs]
 
     def get_state(self) -> np.ndarray:
         """The physics states of all copies, shape ``[num_envs, state_size]``, float64."""
+        if self._batched_pointmass:  # qpos and qvel, read from the views (get_state costs more than mj_step here)
+            return np.concatenate([np.stack(self._qpos), np.stack(self._qvel)], axis=1)
         return np.stack([env.physics.get_state() for env in self.envs])
 
     def _reset_one(self, index: int, state: np.ndarray | None = None) -> np.ndarray:
@@ -203,15 +200,15 @@ class DMCVectorEnv(VectorEnv):
         return obs, rewards, np.zeros(self.num_envs, dtype=bool), truncated, {}
 
     def _step_pointmass(self, actions: np.ndarray, skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        warnings_before = np.stack(self._warnings)
         for i, (model, data) in enumerate(self._mj):
             if not skip[i]:
-                before = self._warnings[i].copy()
                 self._ctrl[i][:] = actions[i]
                 mujoco.mj_step(model, data)
-                try:
-                    raise_new_warnings(self._warnings[i], before)
-                except control.PhysicsError as error:
-                    raise control.PhysicsError(f"copy {i}: {error}") from error
+        raised = (np.stack(self._warnings) > warnings_before) & ~skip[:, None]
+        if raised.any():
+            index = int(np.flatnonzero(raised.any(axis=1))[0])
+            raise control.PhysicsError(f"copy {index}: {warning_message(raised[index])}")
         position, velocity = np.stack(self._qpos), np.stack(self._qvel)
         rewards = self._reward_fn(position, velocity, actions)
         obs = np.concatenate([position, velocity], axis=1).astype(np.float32)

@@ -23,7 +23,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper, VecMonitor
 
-from sb3_latent.arguments import check_argument_types, check_learning_rate
+from sb3_latent.arguments import check_argument_types, check_learning_rate, check_seed, check_total_timesteps
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.checkpoint import checked_fingerprint
 from sb3_latent.bfm.nn import project_to_sphere
@@ -281,6 +281,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
     def _check_hyperparameters(self) -> None:
         """Refuse values that would break LoLA; run by :meth:`_setup_model`, so for a model
         being loaded (whose zip may hold anything) as for a new one."""
+        check_seed("LoLA", self.seed)
         check_argument_types(
             "LoLA",
             ints={
@@ -580,6 +581,7 @@ class LoLA(PickleFreeSaveMixin, BaseAlgorithm):
         """
         if self._task is None:
             raise ValueError("this LoLA model has no env: pass one to LoLA.load(path, env=...) or call set_env()")
+        total_timesteps = check_total_timesteps("LoLA", total_timesteps)
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )

@@ -13,6 +13,9 @@ from torch import nn
 
 from sb3_latent.bfm.nn import project_to_sphere
 
+#: The largest ``|log sigma|`` taken: sigma from 2e-9 to 5e8 (exp(100) is inf in float32, every sample non-finite).
+MAX_ABS_LOG_STD = 20.0
+
 
 class LatentGaussianPolicy(BasePolicy):
     """pi_{mu, sigma} = N(mu, diag(sigma^2)) over raw latents z (paper Section 3.2).
@@ -54,6 +57,11 @@ class LatentGaussianPolicy(BasePolicy):
         )
         if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"LatentGaussianPolicy needs a 1-d Box action space (a latent env's), got {action_space}")
+        if not isinstance(log_std_init, int | float) or not abs(log_std_init) <= MAX_ABS_LOG_STD:  # refuses NaN too
+            raise ValueError(
+                f"LatentGaussianPolicy: log_std_init={log_std_init!r}: expected a number in "
+                f"[-{MAX_ABS_LOG_STD:g}, {MAX_ABS_LOG_STD:g}] (sigma = exp(log_std_init))"
+            )
         self.log_std_init = log_std_init
         self.learn_std = learn_std
         self.z_dim = action_space.shape[0]
