@@ -93,7 +93,7 @@ def resolve_bfm(path: str | None, env_id: str) -> tuple[FBModel, str]:
         domain = parse_env_id(env_id)[0]
         shipped = PRETRAINED_DIR / f"{domain}_fb"
         if (shipped / "config.json").is_file():
-            path = str(shipped)
+            return load_bfm(shipped), f"shipped model `{shipped.name}`"
     if path is not None:
         return load_bfm(path), f"checkpoint `{path}`"
     env = gym.make(env_id)

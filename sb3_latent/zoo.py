@@ -23,8 +23,9 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
 from sb3_latent.zoo_safety import harden_zoo
 
-#: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``.
-ZOO_HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "zoo_hyperparams"
+#: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``, linked into the
+#: package as ``sb3_latent/zoo_hyperparams`` (a wheel holds a copy).
+ZOO_HYPERPARAMS_DIR = Path(__file__).resolve().parent / "zoo_hyperparams"
 
 
 def sample_lola_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
@@ -162,10 +163,7 @@ def _with_default_config(argv: list[str]) -> list[str]:
         return argv
     config = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
     if not config.is_file():
-        raise SystemExit(
-            f"{config} not found: the default configs live in the repository's zoo_hyperparams/, which only an "
-            "editable install (pip install -e .) keeps at hand; pass --conf-file <yml> otherwise"
-        )
+        raise SystemExit(f"{config} not found: this installation of sb3-latent lacks zoo_hyperparams/; pass --conf-file <yml>")
     return [*argv, "--conf-file", str(config)]
 
 

@@ -162,9 +162,7 @@ class HoldConfig:
     :param min_steps: shortest hold, in steps
     :param max_steps: longest hold, in steps (holds are uniform on ``[min_steps, max_steps]``)
     :param bang_bang: draw each action component from the box's bounds (its corners) instead
-        of uniformly over the box. Measured on the pointmass maze from the task start
-        (300 episodes, 2 seeds): uniform covered 82-89% of the grid with 80-82% of the states
-        in the start room, bang-bang 80-86% with 90%; from uniform starts both cover >= 99.5%.
+        of uniformly over the box (coverage of each: ``benchmarks/results/coverage.md``)
     """
 
     min_steps: int = 10

@@ -1,0 +1,1 @@
+"""What ReLA, LoLA and the TD3 baselines share."""
