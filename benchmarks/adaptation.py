@@ -92,32 +92,13 @@ class RunSpec:
         return self.algo + "[" + ",".join(f"{key}={value}" for key, value in self.overrides) + "]"
 
 
-def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
-    """The zoo YAML entry of ``algo`` for ``env_id`` (else its ``default``)."""
-    import yaml
-
-    from sb3_latent.zoo import ZOO_HYPERPARAMS_DIR
-
-    path = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
-    entries = yaml.safe_load(path.read_text())
-    if env_id not in entries and "default" not in entries:
-        raise ValueError(f"{path}: no entry for {env_id!r} and no 'default'")
-    params = dict(entries.get(env_id, entries.get("default")))
-    if isinstance(params.get("policy_kwargs"), str):
-        # rl-zoo3 runs such a string as Python; this grid reads the YAML's data only.
-        raise ValueError(f"{path}: policy_kwargs is the string {params['policy_kwargs']!r}; write it as a YAML mapping")
-    return params
-
-
 def build_model(spec: RunSpec):
     """The algorithm of ``spec`` with its zoo hyperparameters, on the task's latent env (LoLA,
     TD3-z) or on the task env with the latent env's BFM (ReLA, the TD3 baselines). The latent
     env is returned too: it holds the BFM and z_r for the evaluation."""
-    from stable_baselines3.common.noise import NormalActionNoise
-
     from sb3_latent.envs import parse_env_id
     from sb3_latent.latent_env import BFMLatentEnv, latent_env_id
-    from sb3_latent.zoo import LATENT_ACTION_ALGOS, algorithms
+    from sb3_latent.zoo import LATENT_ACTION_ALGOS, action_noise, algorithms, zoo_hyperparams
 
     env = BFMLatentEnv(spec.task, bfm=spec.bfm, seed=spec.seed)  # a folder or a shipped model's name
     latent = spec.algo in LATENT_ACTION_ALGOS
@@ -133,12 +114,7 @@ def build_model(spec: RunSpec):
         if not isinstance(entries, dict):
             raise ValueError(f"--set {key}: zoo_hyperparams/{spec.algo}.yml's {outer!r} is {entries!r}, not a dict")
         params[outer] = {**entries, inner: value}
-    noise_type, noise_std = params.pop("noise_type", None), params.pop("noise_std", 0.0)
-    if noise_type == "normal":
-        n_actions = (env if latent else env.task_env).action_space.shape[0]
-        params["action_noise"] = NormalActionNoise(np.zeros(n_actions), noise_std * np.ones(n_actions))
-    elif noise_type is not None:
-        raise ValueError(f"zoo_hyperparams/{spec.algo}.yml: noise_type {noise_type!r} is not supported here (use 'normal')")
+    params = action_noise(params, (env if latent else env.task_env).action_space.shape[0])
     policy = params.pop("policy", "BFMPolicy")
     if not latent:
         params["bfm"] = env.bfm

@@ -16,12 +16,14 @@ from types import TracebackType
 from typing import Any, NoReturn
 from unittest import mock
 
+import numpy as np
 import optuna
 import rl_zoo3
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
 from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
-from sb3_latent.zoo_safety import harden_zoo
+from sb3_latent.zoo_safety import check_hyperparams, harden_zoo, load_yaml
 
 #: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``, linked into the
 #: package as ``sb3_latent/zoo_hyperparams`` (a wheel holds a copy).
@@ -49,6 +51,44 @@ def sample_off_policy_params(trial: optuna.Trial, n_actions: int, n_envs: int, a
         "gradient_steps": trial.suggest_categorical("gradient_steps", [1, 4, 8]),
         "policy_delay": trial.suggest_categorical("policy_delay", [1, 4]),
     }
+
+
+def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """The entry of ``zoo_hyperparams/<algo>.yml`` for ``env_id`` (else its ``default``), read as
+    the CLI reads it (:func:`~sb3_latent.zoo_safety.load_yaml`, strings rl-zoo3 would ``eval``
+    parsed as Python literals, wrappers and callbacks checked).
+
+    :param algo: one of :func:`algorithms`
+    :param env_id: the env the entry is for
+    :return: the hyperparameters, ``n_timesteps`` and ``noise_type`` included
+    """
+    path = ZOO_HYPERPARAMS_DIR / f"{algo}.yml"
+    entries = load_yaml(path)
+    if not isinstance(entries, dict) or (env_id not in entries and "default" not in entries):
+        raise ValueError(f"{path}: no entry for {env_id!r} and no 'default'")
+    return check_hyperparams(entries.get(env_id, entries.get("default")), f"{path}, {env_id}")
+
+
+def action_noise(hyperparams: dict[str, Any], n_actions: int) -> dict[str, Any]:
+    """``hyperparams`` with ``noise_type`` and ``noise_std`` turned into the ``action_noise`` of
+    SB3, as rl-zoo3 does (``normal`` and ``ornstein-uhlenbeck``).
+
+    :param hyperparams: a zoo entry (:func:`zoo_hyperparams`)
+    :param n_actions: the size of the actions the noise is added to
+    :return: the entry without ``noise_type`` and ``noise_std``, with ``action_noise`` where it had a noise
+    """
+    hyperparams = dict(hyperparams)
+    noise_type, noise_std = hyperparams.pop("noise_type", None), hyperparams.pop("noise_std", 0.0)
+    if noise_type is None:
+        return hyperparams
+    mean, std = np.zeros(n_actions), noise_std * np.ones(n_actions)
+    if "normal" in noise_type:
+        hyperparams["action_noise"] = NormalActionNoise(mean, std)
+    elif "ornstein-uhlenbeck" in noise_type:
+        hyperparams["action_noise"] = OrnsteinUhlenbeckActionNoise(mean, std)
+    else:
+        raise ValueError(f"noise_type {noise_type!r}: expected 'normal' or 'ornstein-uhlenbeck', as rl-zoo3")
+    return hyperparams
 
 
 def _identity(params: dict[str, Any]) -> dict[str, Any]:

@@ -197,12 +197,18 @@ def test_every_zoo_algorithm_builds_from_its_yaml(algo, bfm_path, load_benchmark
         assert model.policy.net_args["net_arch"] == [1024, 1024]
 
 
-def test_a_policy_kwargs_string_is_refused_with_its_file(tmp_path, monkeypatch, load_benchmark):
-    adaptation = load_benchmark("adaptation")
-    (tmp_path / "td3_z.yml").write_text('default:\n  policy_kwargs: "dict(net_arch=[64])"\n')
+def test_the_grid_reads_the_yaml_as_the_cli_does(tmp_path, monkeypatch):
+    from sb3_latent.zoo import zoo_hyperparams
+
+    marker = tmp_path / "marker"
+    payload = f"__import__('os').system('touch {marker}')"
+    config = f'default:\n  policy_kwargs: "dict(net_arch=[64])"\nbad:\n  policy_kwargs: "{payload}"\n'
+    (tmp_path / "td3_z.yml").write_text(config)
     monkeypatch.setattr("sb3_latent.zoo.ZOO_HYPERPARAMS_DIR", tmp_path)
-    with pytest.raises(ValueError, match="td3_z.yml: policy_kwargs is the string"):
-        adaptation.zoo_hyperparams("td3_z", "sb3_latent/pointmass_maze-loop-latent-v0")
+    assert zoo_hyperparams("td3_z", "sb3_latent/pointmass_maze-loop-latent-v0")["policy_kwargs"] == {"net_arch": [64]}
+    with pytest.raises(ValueError, match="td3_z.yml, bad: policy_kwargs"):
+        zoo_hyperparams("td3_z", "bad")
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize(
