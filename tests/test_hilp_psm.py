@@ -46,6 +46,14 @@ def synthetic_data(n: int = 2000, seed: int = 0) -> dict[str, np.ndarray]:
     return {"observation": obs, "action": action, "next_observation": next_obs, "discount": np.ones(n, np.float32)}
 
 
+def replay_of(data: dict[str, np.ndarray]) -> OfflineReplay:
+    """The synthetic transitions as a replay, each its own one-step episode."""
+    steps_left = np.zeros(len(data["observation"]), dtype=np.int64)
+    return OfflineReplay(
+        data["observation"], data["action"], data["next_observation"], data["discount"], steps_left=steps_left
+    )
+
+
 @pytest.fixture(scope="module")
 def data() -> dict[str, np.ndarray]:
     return synthetic_data()
@@ -67,8 +75,7 @@ def trained(request, data):
         )
     )
     trainer = trainer_cls(model, seed=0)
-    replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
-    history = [trainer.update(replay.sample(model.config.batch_size, trainer.generator)) for _ in range(STEPS)]
+    history = [trainer.update(trainer.sample(replay_of(data))) for _ in range(STEPS)]
     return name, trainer, history
 
 
@@ -149,10 +156,10 @@ def test_trainer_resumes_exactly(trained, data):
     resumed = trainer_cls(model_cls(OBS_DIM, ACTION_DIM, trainer.model.config), seed=123)
     # Cloned, as a saved file would be: the live tensors would share Adam's moments.
     resumed.load_state_tensors({key: value.clone() for key, value in trainer.state_tensors().items()})
-    replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
+    replay = replay_of(data)
     for _ in range(2):
-        expected = trainer.update(replay.sample(trainer.model.config.batch_size, trainer.generator))
-        assert resumed.update(replay.sample(resumed.model.config.batch_size, resumed.generator)) == expected
+        expected = trainer.update(trainer.sample(replay))
+        assert resumed.update(resumed.sample(replay)) == expected
 
 
 def test_codebook_policies_are_deterministic_and_distinct():
@@ -191,3 +198,77 @@ def test_the_shipped_hilp_model_loads_and_infers_task_latents():
     assert z_top_left.norm().item() == pytest.approx(math.sqrt(50), rel=1e-5)
     # Opposite corners of the maze get clearly different latents.
     assert torch.nn.functional.cosine_similarity(z_top_left, z_bottom_right, dim=0) < 0.9
+
+
+# -- HILP's goals: later states of the same trajectory ------------------------------------------
+def chain_episodes(n_states: int = 8, episodes: int = 40, length: int = 30, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random walks on a chain of ``n_states`` cells (one-hot observations), one episode after the other."""
+    rng = np.random.default_rng(seed)
+    eye = np.eye(n_states, dtype=np.float32)
+    parts: dict[str, list[np.ndarray]] = {key: [] for key in ("observation", "action", "next_observation", "steps_left")}
+    for _ in range(episodes):
+        cells = [int(rng.integers(n_states))]
+        moves = rng.choice([-1, 1], size=length)
+        for move in moves:
+            cells.append(int(np.clip(cells[-1] + move, 0, n_states - 1)))
+        cells = np.array(cells)
+        parts["observation"].append(eye[cells[:-1]])
+        parts["next_observation"].append(eye[cells[1:]])
+        parts["action"].append(moves[:, None].astype(np.float32))
+        parts["steps_left"].append(np.arange(length - 1, -1, -1))
+    data = {key: np.concatenate(value) for key, value in parts.items()}
+    data["discount"] = np.ones(len(data["action"]), np.float32)
+    return data
+
+
+def test_future_goals_are_later_states_of_the_same_episode():
+    episodes, length = 50, 30
+    episode, step = np.divmod(np.arange(episodes * length), length)
+    obs = np.stack([episode, step], axis=1).astype(np.float32)  # each state names its episode and step
+    next_obs = np.stack([episode, step + 1], axis=1).astype(np.float32)
+    replay = OfflineReplay(
+        obs, np.zeros((len(obs), 1), np.float32), next_obs, np.ones(len(obs), np.float32), steps_left=length - 1 - step
+    )
+    batch = replay.sample(20_000, torch.Generator().manual_seed(0), future_discount=0.9)
+    (here_episode, here_step), (goal_episode, goal_step) = batch.obs.T, batch.future_obs.T
+    assert torch.equal(goal_episode, here_episode)  # never another episode's state
+    assert (goal_step > here_step).all() and (goal_step <= length).all()  # later, and not past the episode's end
+    # From the first half of an episode the offset is (nearly) uncut: geometric with mean 1 / (1 - 0.9) = 10.
+    offsets = (goal_step - here_step)[here_step < 5]
+    assert 9.0 < offsets.mean() < 10.5 and (offsets == 1).float().mean().item() == pytest.approx(0.1, abs=0.02)
+    with pytest.raises(ValueError, match="steps_left"):
+        OfflineReplay(obs, np.zeros((len(obs), 1), np.float32), next_obs, np.ones(len(obs), np.float32)).sample(
+            4, future_discount=0.9
+        )
+
+
+def test_a_hilp_batch_without_future_goals_is_refused(trained, data):
+    name, trainer, _ = trained
+    if name == "hilp":
+        plain = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
+        with pytest.raises(ValueError, match="future"):
+            trainer.update(plain.sample(8, trainer.generator))
+        with pytest.raises(ValueError, match="future_goal_prob"):
+            HILPConfig(future_goal_prob=0.8, next_goal_prob=0.3)
+
+
+def test_hilp_distances_order_a_chain_by_its_shortest_paths():
+    """Trained on random walks, ||phi(s) - phi(g)|| grows with the number of steps from s to g: with
+    expectile 0.9 (towards the optimal value) about one unit per step of the shortest path."""
+    data = chain_episodes()
+    sizes = dict(z_dim=8, feature_hidden_dim=64, hidden_dim=32, embedding_dim=32, batch_size=128)
+    config = HILPConfig.preset("cpu", **sizes, expectile=0.9, feature_tau=0.05)
+    torch.manual_seed(0)
+    model = HILPModel(8, 1, config)
+    trainer = MODELS["hilp"][1](model, seed=0)
+    replay = OfflineReplay(
+        data["observation"], data["action"], data["next_observation"], data["discount"], steps_left=data["steps_left"]
+    )
+    for _ in range(600):
+        trainer.update(trainer.sample(replay))
+    with torch.no_grad():
+        phi = model.feature_net(torch.eye(8))
+    distance = torch.cdist(phi, phi)
+    by_steps = [distance.diagonal(k).mean().item() for k in range(1, 8)]  # mean distance of the cells k steps apart
+    assert all(near < far for near, far in zip(by_steps, by_steps[1:], strict=False)), by_steps
+    assert by_steps[-1] / by_steps[0] > 5, by_steps  # 7 steps against 1 (a random walk's hitting times grow faster)

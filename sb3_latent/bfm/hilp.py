@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from sb3_latent.bfm.buffer import TransitionBatch
+from sb3_latent.bfm.buffer import OfflineReplay, TransitionBatch
 from sb3_latent.bfm.checkpoint import register_bfm
 from sb3_latent.bfm.sf import SFConfig, SFModel, SFTrainer
 
@@ -25,14 +25,26 @@ class HILPConfig(SFConfig):
     :param expectile: expectile of the value loss (paper: 0.5, a plain squared loss; above 0.5
         it approaches the optimal rather than the data policy's goal-reaching value).
     :param feature_discount: discount of the goal-conditioned value (paper: 0.98).
-    :param next_goal_prob: probability that a transition's goal is its own next state; other
-        goals are next states of random transitions of the batch.
+    :param future_goal_prob: probability that a transition's goal is a later state of its own
+        trajectory, ``k >= 1`` steps on with ``k`` geometric in ``feature_discount`` (Park et al.
+        2024: 0.625).
+    :param next_goal_prob: probability that the goal is the transition's own next state; the
+        other goals (Park et al.: 0.375) are next states of random transitions of the batch.
     """
 
     feature_tau: float = 0.005
     expectile: float = 0.5
     feature_discount: float = 0.98
-    next_goal_prob: float = 0.3
+    future_goal_prob: float = 0.625
+    next_goal_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.future_goal_prob + self.next_goal_prob > 1:
+            raise ValueError(
+                f"HILPConfig: future_goal_prob {self.future_goal_prob} + next_goal_prob {self.next_goal_prob} > 1: "
+                "the rest is the share of random goals"
+            )
 
     @classmethod
     def preset(cls, name: str, domain: str | None = None, **overrides: Any) -> HILPConfig:
@@ -91,15 +103,21 @@ class HILPTrainer(SFTrainer):
 
     model: HILPModel
 
+    def sample(self, replay: OfflineReplay) -> TransitionBatch:
+        """A batch with a later state of each transition's trajectory (its future goal)."""
+        config = self.model.config
+        future_discount = config.feature_discount if config.future_goal_prob > 0 else None
+        return replay.sample(config.batch_size, self.generator, future_discount=future_discount)
+
     def feature_noise(self, n: int) -> dict[str, torch.Tensor]:
         g, device = self.generator, self.generator.device
         return {
             "goal_rows": torch.randint(n, (n,), generator=g, device=device),
-            "use_next": torch.rand(n, 1, generator=g, device=device) < self.model.config.next_goal_prob,
+            "goal_draw": torch.rand(n, 1, generator=g, device=device),
         }
 
     def feature_losses(
-        self, batch: TransitionBatch, goal_rows: torch.Tensor, use_next: torch.Tensor
+        self, batch: TransitionBatch, goal_rows: torch.Tensor, goal_draw: torch.Tensor
     ) -> dict[str, torch.Tensor]:
         """The Hilbert-representation value loss of Park et al. (2024), IQL-style:
 
@@ -108,16 +126,22 @@ class HILPTrainer(SFTrainer):
         expectile weight |tau - 1(A < 0)| set by the target advantage
         A = -1(s != g) + gamma_f Vbar(s', g) - Vbar(s, g).
 
-        Goal sampling: our batches are i.i.d. transitions, not trajectories, so the
-        "future state of the same trajectory" is the transition's own next state s' (with
-        probability ``next_goal_prob``: it anchors one step to distance 1), and the other
-        goals are next states of random transitions of the batch (their distances propagate
-        by bootstrapping through Vbar(s', g)). Goals equal to s are not drawn: V(s, s) = 0
-        holds by construction, so they would carry no gradient.
+        Goals, as the reference samples them: with probability ``future_goal_prob`` a later
+        state of the transition's own trajectory (``batch.future_obs``, geometric in the feature
+        discount: the distances along the data's own paths), with ``next_goal_prob`` its next
+        state s', else the next state of a random transition of the batch (``goal_rows``:
+        distances between unrelated states, by bootstrapping through Vbar(s', g)). Goals equal to
+        s are not drawn: V(s, s) = 0 holds by construction, so they would carry no gradient.
         """
         config = self.model.config
         n = len(batch.obs)
-        goal = torch.where(use_next, batch.next_obs, batch.next_obs[goal_rows])
+        goal = batch.next_obs[goal_rows]
+        if config.next_goal_prob > 0:
+            goal = torch.where(goal_draw < config.future_goal_prob + config.next_goal_prob, batch.next_obs, goal)
+        if config.future_goal_prob > 0:
+            if batch.future_obs is None:
+                raise ValueError("HILP's future-state goals need a batch from HILPTrainer.sample (the episodes' order)")
+            goal = torch.where(goal_draw < config.future_goal_prob, batch.future_obs, goal)
         not_reached = (batch.obs != goal).any(-1).float()
         with torch.no_grad():
             target_obs, target_next, target_goal = self.target_features(torch.cat([batch.obs, batch.next_obs, goal])).split(n)

@@ -418,7 +418,14 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
     except ValueError as error:
         raise SystemExit(f"--set: {error}") from error
     data = load_dataset(args.dataset, args.max_episodes, args.domain)
-    replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
+    replay = OfflineReplay(
+        data["observation"],
+        data["action"],
+        data["next_observation"],
+        data["discount"],
+        device=args.device,
+        steps_left=data["steps_left"],
+    )
     buffer = InferenceBuffer(
         observation=data["observation"],
         action=data["action"],
@@ -535,13 +542,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
         exported.lineage = lineage
         exported.save(checkpoint_dir, extra_files={TRAINER_FILE: trainer.state_tensors()})
 
-    batch_size = model.config.batch_size
     if trainer.num_updates == args.steps:  # a continuation of 0 updates: the exported model, with its lineage
         save()
     with tqdm(total=args.steps, initial=trainer.num_updates, desc=f"{args.model} pretraining", unit="upd") as bar:
         while trainer.num_updates < args.steps:
             try:
-                losses = trainer.update(replay.sample(batch_size, trainer.generator))
+                losses = trainer.update(trainer.sample(replay))
             except NonFiniteTrainingError as error:
                 kept = f"{checkpoint_dir} keeps the last good one" if checkpoint_dir.exists() else "no checkpoint written"
                 raise SystemExit(f"{error}; {kept}") from error

@@ -11,7 +11,7 @@ import warnings
 import torch
 
 from sb3_latent.bfm.base import BaseBFM
-from sb3_latent.bfm.buffer import TransitionBatch
+from sb3_latent.bfm.buffer import OfflineReplay, TransitionBatch
 
 TRAINER_FILE = "trainer.safetensors"
 
@@ -79,6 +79,10 @@ class BaseTrainer(abc.ABC):
     def adam_kwargs() -> dict:
         # One fused kernel per parameter group instead of a Python loop over tensors.
         return {"fused": True}
+
+    def sample(self, replay: OfflineReplay) -> TransitionBatch:
+        """The batch of one update: ``batch_size`` uniform transitions of ``replay``."""
+        return replay.sample(self.model.config.batch_size, self.generator)
 
     @abc.abstractmethod
     def update(self, batch: TransitionBatch) -> dict[str, float]:

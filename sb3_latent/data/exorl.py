@@ -123,6 +123,9 @@ class Transitions:
     :param discount: discount of the transition, ``(N,)`` float32
     :param physics: physics state before the action, ``(N, state_dim)`` float64
     :param next_physics: physics state after the action, ``(N, state_dim)`` float64
+    :param steps_left: transitions after this one in its episode, ``(N,)`` int64 (0 on an
+        episode's last transition): the rows of an episode are consecutive, so row ``i + k``
+        for ``k <= steps_left[i]`` is ``k`` steps later in the same trajectory
     """
 
     observation: np.ndarray
@@ -131,6 +134,7 @@ class Transitions:
     discount: np.ndarray
     physics: np.ndarray
     next_physics: np.ndarray
+    steps_left: np.ndarray
 
     def __len__(self) -> int:
         return len(self.action)
@@ -342,6 +346,7 @@ def load_transitions(
         parts["discount"].append(episode.discount[1:])
         parts["physics"].append(episode.physics[:-1])
         parts["next_physics"].append(episode.physics[1:])
+        parts["steps_left"].append(np.arange(episode.length - 1, -1, -1, dtype=np.int64))
     if outliers:
         warnings.warn(
             f"{directory}: entries beyond {OUTLIER_MAGNITUDE:g} in magnitude, likely broken data that can make "

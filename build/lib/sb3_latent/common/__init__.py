@@ -1,1 +1,0 @@
-"""What ReLA, LoLA and the TD3 baselines share."""
