@@ -62,10 +62,11 @@ def run_cli(main: Callable[[list[str]], Any], argv: list[str] | None = None) -> 
 
 
 def command_name() -> str:
-    """The running command: the module of ``python -m MODULE``, else the script's file name."""
+    """The running command: the module of ``python -m MODULE`` (a package's name, not its
+    ``__main__`` module's), else the script's file name."""
     spec = getattr(sys.modules.get("__main__"), "__spec__", None)
     if spec is not None and spec.name:
-        return spec.name
+        return spec.name.removesuffix(".__main__")
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "sb3_latent"
 
 

@@ -1,6 +1,7 @@
 """The safe checkpoint format of the BFMs: writing (:func:`save_bfm`), reading and validating
-(:func:`load_bfm`), the registry of loadable model kinds, and the weights fingerprints of
-adaptation runs.
+(:func:`load_bfm`), the registries of what it loads (the model kinds of sb3-latent's checkpoints,
+:func:`register_bfm`, and the layouts of other packages' folders, :func:`register_layout`), and the
+weights fingerprints of adaptation runs.
 
 A checkpoint is a folder:
 
@@ -29,6 +30,7 @@ import os
 import shutil
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -102,6 +104,7 @@ class InferenceBuffer:
         return InferenceBuffer(**{name: getattr(self, name)[rows] for name in self.field_names()})
 
 
+#: The model classes of sb3-latent's checkpoints, by the ``kind`` their ``config.json`` names (:func:`register_bfm`).
 _MODEL_KINDS: dict[str, type[BaseBFM]] = {}
 
 
@@ -109,6 +112,33 @@ def register_bfm(cls: type[BaseBFM]) -> type[BaseBFM]:
     """Class decorator: make a BFM class loadable from checkpoints by its ``kind``."""
     _MODEL_KINDS[cls.kind] = cls
     return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class ForeignLayout:
+    """A model folder of another package's layout, which :func:`load_bfm` reads too (its
+    ``config.json`` names no ``kind``, so the folder is recognised by its contents).
+
+    :param kind: the ``kind`` of the models it holds (what ``load_bfm``'s ``expected_kind`` is compared with).
+    :param name: what messages call such a model, e.g. ``"Meta Motivo"``.
+    :param recognises: ``recognises(folder)``: whether a folder is of this layout.
+    :param load: ``load(folder, device)``: the folder's model, validated, on ``device`` and frozen.
+    """
+
+    kind: str
+    name: str
+    recognises: Callable[[Path], bool]
+    load: Callable[[Path, str | torch.device], BaseBFM]
+
+
+#: The layouts of other packages' folders that :func:`load_bfm` reads, by model kind (:func:`register_layout`).
+_FOREIGN_LAYOUTS: dict[str, ForeignLayout] = {}
+
+
+def register_layout(layout: ForeignLayout) -> None:
+    """Make :func:`load_bfm` read the folders of another package's layout (the module that
+    defines the model registers it, as sb3-latent's own model classes register with :func:`register_bfm`)."""
+    _FOREIGN_LAYOUTS[layout.kind] = layout
 
 
 def save_bfm(bfm: BaseBFM, path: str | os.PathLike, extra_files: dict[str, dict[str, torch.Tensor]] | None = None) -> None:
@@ -314,15 +344,17 @@ def check_lineage(lineage: Any, where: str) -> None:
 
 def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expected_kind: str | None = None) -> BaseBFM:
     """Load any BFM checkpoint folder (see the module docstring), validating every file. A
-    Meta Motivo folder (its ``config.json`` has ``archi`` and no ``kind``) is loaded by
-    :func:`~sb3_latent.bfm.metamotivo.load_metamotivo`."""
-    from sb3_latent.bfm.metamotivo import MetaMotivoModel, is_metamotivo_folder, load_metamotivo
+    folder of a registered foreign layout (:func:`register_layout`; a Meta Motivo folder, whose
+    ``config.json`` has ``archi`` and no ``kind``) is loaded by that layout's loader.
 
+    :param expected_kind: refuse a model of another kind (``None``: any).
+    """
     path = Path(path)
-    if is_metamotivo_folder(path):
-        if expected_kind not in (None, MetaMotivoModel.kind):
-            raise CheckpointError(f"{path / CONFIG_FILE}: a Meta Motivo model, expected kind {expected_kind!r}")
-        return load_metamotivo(path, device=device)
+    layout = next((layout for layout in _FOREIGN_LAYOUTS.values() if layout.recognises(path)), None)
+    if layout is not None:
+        if expected_kind not in (None, layout.kind):
+            raise CheckpointError(f"{path / CONFIG_FILE}: a {layout.name} model, expected kind {expected_kind!r}")
+        return layout.load(path, device)
     config = read_checkpoint_config(path)
     if expected_kind is not None and config["kind"] != expected_kind:
         raise CheckpointError(f"{path / CONFIG_FILE}: field 'kind' is {config['kind']!r}, expected {expected_kind!r}")

@@ -9,6 +9,7 @@ import torch
 
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.checkpoint import BUFFER_FILE, WEIGHTS_FILE, CheckpointError, load_bfm, read_checkpoint_config
+from sb3_latent.bfm.hub import download_metamotivo
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 
@@ -39,10 +40,8 @@ def load_pretrained(name: str = "pointmass_maze_fb", device: str | torch.device 
     Motivo release from the Hugging Face Hub by its repository id, e.g.
     ``load_pretrained("facebook/metamotivo-S-1")`` (only its ``config.json`` and
     ``model.safetensors`` are fetched, into huggingface_hub's cache:
-    :func:`~sb3_latent.bfm.metamotivo.download_metamotivo`)."""
+    :func:`~sb3_latent.bfm.hub.download_metamotivo`)."""
     if "/" in name:
-        from sb3_latent.bfm.metamotivo import download_metamotivo
-
         return load_bfm(download_metamotivo(name), device=device)
     return load_bfm(pretrained_path(name), device=device)
 

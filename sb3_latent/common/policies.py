@@ -15,6 +15,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
 from sb3_latent.bfm.base import BaseBFM
+from sb3_latent.bfm.metamotivo import MetaMotivoModel, MetaMotivoPolicy
 from sb3_latent.bfm.nn import ActorNetwork
 from sb3_latent.bfm.two_tower import TwoTowerBFM
 
@@ -106,8 +107,6 @@ class BFMActor(BasePolicy):
 
 def build_actor(obs_dim: int, action_dim: int, z_dim: int, actor_arch: dict[str, Any]) -> nn.Module:
     """A fresh actor network of the architecture ``actor_arch`` (a BFM's ``actor_arch()``)."""
-    from sb3_latent.bfm.metamotivo import MetaMotivoModel, MetaMotivoPolicy
-
     if actor_arch.get("kind") != MetaMotivoModel.kind:
         raise ValueError(
             f"actor_arch of kind {actor_arch.get('kind')!r}: only {MetaMotivoModel.kind!r} actors are built from an actor_arch"

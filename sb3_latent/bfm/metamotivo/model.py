@@ -8,10 +8,8 @@ state dict: ``_backward_map``, ``_forward_map``, ``_actor``, ``_obs_normalizer``
 ``_critic`` and ``_discriminator``). There is no "kind" field: a folder is recognised by ``archi``.
 Anything else in the folder (a pickled ``optimizers.pth``) is never read.
 
-The networks here are written from the layout of those files, not from Meta Motivo's code (CC
-BY-NC; it is neither copied nor imported): every observation goes through the frozen normaliser before every network; F and
-the critic are ensembles whose linear weights are stored ``[n, in, out]``; B ends on the sqrt(d)
-sphere; the discriminator takes ``[z, obs]`` (z first).
+This module registers the layout with :func:`~sb3_latent.bfm.checkpoint.load_bfm`; the networks
+are in :mod:`~sb3_latent.bfm.metamotivo.networks`.
 """
 
 from __future__ import annotations
@@ -20,12 +18,9 @@ import dataclasses
 import json
 import math
 import os
-import socket
-import urllib.parse
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -36,15 +31,21 @@ from sb3_latent.bfm.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     CheckpointError,
+    ForeignLayout,
     InferenceBuffer,
-    load_bfm,
     read_safetensors,
+    register_layout,
 )
-from sb3_latent.bfm.nn import EnsembleLinear
-from sb3_latent.cli import ArgumentParser, run_cli
+from sb3_latent.bfm.metamotivo.inference_buffer import load_inference_buffer
+from sb3_latent.bfm.metamotivo.networks import (
+    Actor,
+    BackwardMap,
+    Discriminator,
+    ForwardMap,
+    MetaMotivoPolicy,
+    ObservationNormalizer,
+)
 
-#: The Hub files of a release that are read; the pickled ones next to them never are.
-HUB_FILES = (CONFIG_FILE, WEIGHTS_FILE)
 #: Rows of B evaluated at once by reward inference (bounds the memory of a large buffer).
 INFERENCE_CHUNK = 65536
 #: Meta Motivo's softmax-weighted reward inference: weights softmax(r / 0.1) over the samples.
@@ -133,186 +134,6 @@ class MetaMotivoConfig:
         return cls(**{key: value for key, value in data.items() if key in known})
 
 
-# -- building blocks ---------------------------------------------------------------------
-class ObservationNormalizer(nn.Module):
-    """The frozen observation normaliser: ``(x - mean) / sqrt(var + 1e-5)`` with the stored
-    running statistics, in every mode (never updated, so a copy put in training mode by SB3
-    behaves the same). Key names as BatchNorm1d's."""
-
-    def __init__(self, dim: int) -> None:
-        super().__init__()
-        self.register_buffer("running_mean", torch.zeros(dim))
-        self.register_buffer("running_var", torch.ones(dim))
-        self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.batch_norm(x, self.running_mean, self.running_var, None, None, False, 0.0, 1e-5)
-
-
-class EnsembleLayerNorm(nn.Module):
-    """Layer norm with one affine pair per ensemble member, weight and bias ``[n, 1, dim]``."""
-
-    def __init__(self, n: int, dim: int) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(n, 1, dim))
-        self.bias = nn.Parameter(torch.zeros(n, 1, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, x.shape[-1:], None, None, 1e-5) * self.weight + self.bias
-
-
-def _linear(n: int, in_dim: int, out_dim: int) -> nn.Module:
-    return nn.Linear(in_dim, out_dim) if n == 1 else EnsembleLinear(n, in_dim, out_dim)
-
-
-def _layer_norm(n: int, dim: int) -> nn.Module:
-    return nn.LayerNorm(dim) if n == 1 else EnsembleLayerNorm(n, dim)
-
-
-class Block(nn.Module):
-    """Layer norm -> linear (-> Mish): keys ``mlp.0`` (norm), ``mlp.1`` (linear)."""
-
-    def __init__(self, n: int, in_dim: int, out_dim: int, activation: bool) -> None:
-        super().__init__()
-        self.mlp = nn.Sequential(_layer_norm(n, in_dim), _linear(n, in_dim, out_dim), *([nn.Mish()] if activation else []))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mlp(x)
-
-
-class ResidualBlock(Block):
-    """``x + Mish(linear(layer_norm(x)))``."""
-
-    def __init__(self, n: int, dim: int) -> None:
-        super().__init__(n, dim, dim, activation=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.mlp(x)
-
-
-def embedding(n: int, in_dim: int, block: dict[str, Any]) -> nn.Sequential:
-    """An input tower to ``hidden_dim / 2``: "simple" is linear, layer norm, tanh, then
-    ``embedding_layers - 2`` ReLU layers and a last ReLU layer; "residual" is a Mish block,
-    ``embedding_layers - 2`` residual blocks and a last Mish block."""
-    hidden, layers = block["hidden_dim"], block.get("embedding_layers", 2)
-    if block.get("model", "simple") == "residual":
-        return nn.Sequential(
-            Block(n, in_dim, hidden, True),
-            *[ResidualBlock(n, hidden) for _ in range(layers - 2)],
-            Block(n, hidden, hidden // 2, True),
-        )
-    modules: list[nn.Module] = [_linear(n, in_dim, hidden), _layer_norm(n, hidden), nn.Tanh()]
-    for _ in range(layers - 2):
-        modules += [_linear(n, hidden, hidden), nn.ReLU()]
-    return nn.Sequential(*modules, _linear(n, hidden, hidden // 2), nn.ReLU())
-
-
-def head(n: int, out_dim: int, block: dict[str, Any]) -> nn.Sequential:
-    """The trunk after the two towers: ``hidden_layers`` ReLU layers then a linear output
-    ("simple"), or ``hidden_layers`` residual blocks then a block without activation ("residual")."""
-    hidden, layers = block["hidden_dim"], block.get("hidden_layers", 1)
-    if block.get("model", "simple") == "residual":
-        return nn.Sequential(*[ResidualBlock(n, hidden) for _ in range(layers)], Block(n, hidden, out_dim, False))
-    modules: list[nn.Module] = []
-    for _ in range(layers):
-        modules += [_linear(n, hidden, hidden), nn.ReLU()]
-    return nn.Sequential(*modules, _linear(n, hidden, out_dim))
-
-
-class ForwardMap(nn.Module):
-    """F(s, a, z) (and FB-CPR's critic, with ``out_dim`` 1): towers ``embed_z`` on ``[s, z]`` and
-    ``embed_sa`` on ``[s, a]``, trunk ``Fs`` on ``[sa, z]``; output ``[n, batch, out_dim]``."""
-
-    def __init__(self, obs_dim: int, action_dim: int, z_dim: int, out_dim: int, block: dict[str, Any]) -> None:
-        super().__init__()
-        self.num_parallel = block.get("num_parallel", 2)
-        self.embed_z = embedding(self.num_parallel, obs_dim + z_dim, block)
-        self.embed_sa = embedding(self.num_parallel, obs_dim + action_dim, block)
-        self.Fs = head(self.num_parallel, out_dim, block)
-
-    def forward(self, obs: torch.Tensor, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        if self.num_parallel > 1:
-            obs, z, action = (x.expand(self.num_parallel, *x.shape) for x in (obs, z, action))
-        z_embedding = self.embed_z(torch.cat([obs, z], dim=-1))
-        sa_embedding = self.embed_sa(torch.cat([obs, action], dim=-1))
-        out = self.Fs(torch.cat([sa_embedding, z_embedding], dim=-1))
-        return out if self.num_parallel > 1 else out.unsqueeze(0)
-
-
-class Actor(nn.Module):
-    """The policy trunk: towers ``embed_z`` on ``[s, z]`` and ``embed_s`` on ``s``, head ``policy``
-    on ``[s, z]`` then tanh (on normalised observations)."""
-
-    def __init__(self, obs_dim: int, action_dim: int, z_dim: int, block: dict[str, Any]) -> None:
-        super().__init__()
-        self.embed_z = embedding(1, obs_dim + z_dim, block)
-        self.embed_s = embedding(1, obs_dim, block)
-        self.policy = head(1, action_dim, block)
-
-    def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        hidden = torch.cat([self.embed_s(obs), self.embed_z(torch.cat([obs, z], dim=-1))], dim=-1)
-        return torch.tanh(self.policy(hidden))
-
-
-class BackwardMap(nn.Module):
-    """B(s): linear, layer norm, tanh, ``hidden_layers - 1`` ReLU layers, linear to z_dim, then the
-    sqrt(d) sphere if ``norm``."""
-
-    def __init__(self, obs_dim: int, z_dim: int, block: dict[str, Any]) -> None:
-        super().__init__()
-        hidden = block["hidden_dim"]
-        modules: list[nn.Module] = [nn.Linear(obs_dim, hidden), nn.LayerNorm(hidden), nn.Tanh()]
-        for _ in range(block.get("hidden_layers", 1) - 1):
-            modules += [nn.Linear(hidden, hidden), nn.ReLU()]
-        self.net = nn.Sequential(*modules, nn.Linear(hidden, z_dim))
-        self.norm = bool(block.get("norm", True))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.net(obs)
-        return math.sqrt(out.shape[-1]) * F.normalize(out, dim=-1) if self.norm else out
-
-
-class Discriminator(nn.Module):
-    """FB-CPR's discriminator logits on ``[z, s]``: linear, layer norm, tanh, ``hidden_layers - 1``
-    ReLU layers, linear to 1."""
-
-    def __init__(self, obs_dim: int, z_dim: int, block: dict[str, Any]) -> None:
-        super().__init__()
-        hidden = block["hidden_dim"]
-        modules: list[nn.Module] = [nn.Linear(z_dim + obs_dim, hidden), nn.LayerNorm(hidden), nn.Tanh()]
-        for _ in range(block.get("hidden_layers", 1) - 1):
-            modules += [nn.Linear(hidden, hidden), nn.ReLU()]
-        self.trunk = nn.Sequential(*modules, nn.Linear(hidden, 1))
-
-    def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.trunk(torch.cat([z, obs], dim=-1))
-
-
-class MetaMotivoPolicy(nn.Module):
-    """pi(s, z) with its observation normaliser, as one module (what TD3(I) and ReLA-a copy and train).
-
-    :param normalizer: the observation normaliser (:class:`ObservationNormalizer` or ``nn.Identity``).
-    :param net: the policy network on normalised observations.
-    """
-
-    def __init__(self, normalizer: nn.Module, net: Actor) -> None:
-        super().__init__()
-        self.normalizer, self.net = normalizer, net
-
-    @classmethod
-    def build(
-        cls, obs_dim: int, action_dim: int, z_dim: int, actor_block: dict[str, Any], norm_obs: bool = True
-    ) -> MetaMotivoPolicy:
-        """A fresh policy of the shapes of a config's ``archi.actor`` block (weights to be loaded)."""
-        return cls(
-            ObservationNormalizer(obs_dim) if norm_obs else nn.Identity(), Actor(obs_dim, action_dim, z_dim, actor_block)
-        )
-
-    def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.net(self.normalizer(obs), z)
-
-
-# -- the model ---------------------------------------------------------------------------
 class MetaMotivoModel(BaseBFM):
     """A Meta Motivo FB or FB-CPR model, frozen, behind the shared BFM contract.
 
@@ -576,149 +397,4 @@ def s1_archi(
     }
 
 
-# -- the Hub -----------------------------------------------------------------------------
-def download_metamotivo(repo_id: str, cache_dir: str | os.PathLike | None = None) -> Path:
-    """Fetch ``config.json`` and ``model.safetensors`` of a Hub release (only those: never the
-    pickled files) with ``huggingface_hub`` and return the local folder. Files already in its
-    cache are used without a connection; otherwise, offline (no route to the Hub, or
-    ``HF_HUB_OFFLINE=1``) or without huggingface_hub, this fails at once, saying how to place the
-    folder by hand."""
-    manual = (
-        f"download {' and '.join(HUB_FILES)} from https://huggingface.co/{repo_id} into one folder by hand and pass that "
-        "folder instead (load_bfm(folder), or bfm=folder)"
-    )
-    try:
-        from huggingface_hub import constants, hf_hub_download
-    except ImportError as error:
-        raise CheckpointError(
-            f"{repo_id}: huggingface_hub is not installed (pip install huggingface_hub); or {manual}"
-        ) from error
-    try:
-        files = [Path(hf_hub_download(repo_id, name, cache_dir=cache_dir, local_files_only=True)) for name in HUB_FILES]
-    except Exception:  # not (all) in the cache: fetch them below
-        if constants.HF_HUB_OFFLINE or not _reachable(constants.ENDPOINT):
-            raise CheckpointError(
-                f"{repo_id}: not in the Hugging Face cache and the Hub ({constants.ENDPOINT}) cannot be reached; {manual}"
-            ) from None
-        try:
-            files = [Path(hf_hub_download(repo_id, name, cache_dir=cache_dir)) for name in HUB_FILES]
-        except Exception as error:  # unknown repo, HTTP errors: huggingface_hub raises many types
-            raise CheckpointError(
-                f"{repo_id}: could not fetch {', '.join(HUB_FILES)} from the Hugging Face Hub ({error}); {manual}"
-            ) from error
-    folders = {file.parent for file in files}
-    if len(folders) != 1:
-        raise CheckpointError(f"{repo_id}: the Hub files landed in different folders {sorted(map(str, folders))}")
-    return folders.pop()
-
-
-def _reachable(endpoint: str, timeout: float = 3.0) -> bool:
-    """Whether a TCP connection to the host of ``endpoint`` (an https URL) opens within ``timeout`` seconds."""
-    url = urllib.parse.urlparse(endpoint)
-    try:
-        socket.create_connection((url.hostname, url.port or 443), timeout=timeout).close()
-    except OSError:
-        return False
-    return True
-
-
-# -- inference buffers -------------------------------------------------------------------
-def load_inference_buffer(path: str | os.PathLike, size: int | None = None, seed: int = 0) -> InferenceBuffer:
-    """Read an inference buffer: Meta Motivo's HDF5 format (``observation``, ``action``,
-    ``next_observation``, ``next_qpos``, ``next_qvel``, flat or with the ``next_*`` arrays in a
-    ``next`` group; needs h5py: ``pip install sb3-latent[humenv]``) or sb3-latent's
-    ``inference_buffer.safetensors``. For HDF5 the relabelling state of a row is
-    ``[next_qpos, next_qvel]`` (what :func:`~sb3_latent.envs.relabel` takes for HumEnv).
-
-    :param size: read only this many rows, drawn at random (``None``: all).
-    :param seed: seed of that draw.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no inference buffer file there")
-    if path.suffix == ".safetensors":
-        arrays = read_safetensors(path, torch_tensors=False)
-        missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
-        if missing:
-            raise CheckpointError(f"{path}: arrays missing {missing}")
-        try:
-            buffer = InferenceBuffer(**{name: arrays[name] for name in InferenceBuffer.field_names()})
-        except ValueError as error:
-            raise CheckpointError(f"{path}: {error}") from error
-        return buffer if size is None else buffer.subsample(size, seed)
-    if path.suffix not in (".hdf5", ".h5"):
-        raise CheckpointError(f"{path}: expected a .hdf5 / .h5 (Meta Motivo) or .safetensors (sb3-latent) inference buffer")
-    try:
-        import h5py
-    except ImportError as error:
-        raise CheckpointError(f"{path}: reading HDF5 buffers needs h5py (pip install h5py)") from error
-    with h5py.File(path, "r") as file:
-
-        def dataset(name: str) -> Any:
-            if name in file:
-                return file[name]
-            if name.startswith("next_") and "next" in file and name[len("next_") :] in file["next"]:
-                return file["next"][name[len("next_") :]]
-            raise CheckpointError(f"{path}: dataset {name!r} missing (keys: {sorted(file.keys())})")
-
-        names = ("observation", "action", "next_observation", "next_qpos", "next_qvel")
-        datasets = {name: dataset(name) for name in names}
-        rows = {name: d.shape[0] for name, d in datasets.items()}
-        if len(set(rows.values())) != 1:
-            raise CheckpointError(f"{path}: datasets have different numbers of rows: {rows}")
-        n = rows["observation"]
-        index = (
-            slice(None)
-            if size is None or size >= n
-            else np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False))
-        )
-        arrays = {name: np.asarray(d[index]) for name, d in datasets.items()}
-    next_physics = np.concatenate([arrays["next_qpos"], arrays["next_qvel"]], axis=1).astype(np.float64)
-    return InferenceBuffer(
-        observation=arrays["observation"].astype(np.float32),
-        action=arrays["action"].astype(np.float32),
-        next_observation=arrays["next_observation"].astype(np.float32),
-        next_physics=next_physics,
-    )
-
-
-#: The inference buffer of the Hub releases (HDF5, 2.8 GB), relative to the repository.
-HUB_INFERENCE_BUFFER = "data/buffer_inference_500000.hdf5"
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m sb3_latent.bfm.metamotivo SOURCE --out FOLDER``: write a Meta Motivo model
-    with ``--buffer-size`` rows of its inference buffer as one folder, ready for
-    ``bfm=FOLDER`` (the latent envs, LoLA, ReLA, the zoo)."""
-
-    parser = ArgumentParser(description=main.__doc__.split("\n")[0].strip("`"))
-    parser.add_argument("source", help="a Meta Motivo folder or a Hub id (e.g. facebook/metamotivo-S-1)")
-    parser.add_argument(
-        "--buffer", default=None, help=f"an inference buffer file (default: the Hub release's {HUB_INFERENCE_BUFFER})"
-    )
-    parser.add_argument(
-        "--buffer-size", type=int, default=100_000, help="rows drawn from it (Meta Motivo's evaluation uses 100,000)"
-    )
-    parser.add_argument("--out", required=True, help="the folder to write")
-    args = parser.parse_args(argv)
-    from sb3_latent.bfm.pretrained import load_pretrained
-
-    try:
-        is_folder = Path(args.source).is_dir()
-        model = load_bfm(args.source) if is_folder else load_pretrained(args.source)
-        buffer = args.buffer
-        if buffer is None:
-            if is_folder:
-                raise SystemExit(f"{args.source}: a folder has no default inference buffer: pass --buffer")
-            from huggingface_hub import hf_hub_download
-
-            buffer = hf_hub_download(args.source, HUB_INFERENCE_BUFFER)
-        model.set_inference_buffer(load_inference_buffer(buffer, size=args.buffer_size))
-        model.save(args.out)
-    except CheckpointError as error:
-        raise SystemExit(str(error)) from error
-    print(f"wrote {args.out}: use it as bfm={args.out!r}")
-
-
-if __name__ == "__main__":
-    run_cli(main)
+register_layout(ForeignLayout(MetaMotivoModel.kind, "Meta Motivo", is_metamotivo_folder, load_metamotivo))
