@@ -398,13 +398,9 @@ def load_bfm(path: str | os.PathLike, device: str | torch.device = "cpu", expect
     check_finite_tensors(weights, str(path / WEIGHTS_FILE))
     model.load_state_dict(weights)
     if BUFFER_FILE in config.get("sha256", {}) or (path / BUFFER_FILE).exists():
-        arrays = read_safetensors(path / BUFFER_FILE, torch_tensors=False)
-        missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
-        if missing:
-            raise CheckpointError(f"{path / BUFFER_FILE}: arrays missing {missing}")
-        check_finite_tensors(arrays, str(path / BUFFER_FILE))
+        buffer = read_inference_buffer(path / BUFFER_FILE)
         try:
-            model.set_inference_buffer(InferenceBuffer(**{name: arrays[name] for name in InferenceBuffer.field_names()}))
+            model.set_inference_buffer(buffer)
         except ValueError as error:
             raise CheckpointError(f"{path / BUFFER_FILE}: {error}") from error
     model.to(device)
@@ -442,3 +438,18 @@ def read_safetensors(file: Path, torch_tensors: bool) -> dict[str, Any]:
             f"{file}: its bytes differ from the SHA-256 recorded in {CONFIG_FILE} (damaged or changed since it was saved)"
         )
     return tensors
+
+
+def read_inference_buffer(file: Path) -> InferenceBuffer:
+    """The inference buffer of an ``inference_buffer.safetensors`` file, checked as
+    :func:`read_safetensors` checks a file, then for every field's array, finite values and one
+    row count; each problem is a :class:`CheckpointError` naming the file."""
+    arrays = read_safetensors(file, torch_tensors=False)
+    missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
+    if missing:
+        raise CheckpointError(f"{file}: arrays missing {missing}")
+    check_finite_tensors(arrays, str(file))
+    try:
+        return InferenceBuffer(**{name: arrays[name] for name in InferenceBuffer.field_names()})
+    except ValueError as error:
+        raise CheckpointError(f"{file}: {error}") from error

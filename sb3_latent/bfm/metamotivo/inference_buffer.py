@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.bfm.checkpoint import CheckpointError, InferenceBuffer, read_safetensors
+from sb3_latent.bfm.checkpoint import CheckpointError, InferenceBuffer, read_inference_buffer
 
 
 def load_inference_buffer(path: str | os.PathLike, size: int | None = None, seed: int = 0) -> InferenceBuffer:
@@ -26,14 +26,7 @@ def load_inference_buffer(path: str | os.PathLike, size: int | None = None, seed
     if not path.is_file():
         raise CheckpointError(f"{path}: no inference buffer file there")
     if path.suffix == ".safetensors":
-        arrays = read_safetensors(path, torch_tensors=False)
-        missing = [name for name in InferenceBuffer.field_names() if name not in arrays]
-        if missing:
-            raise CheckpointError(f"{path}: arrays missing {missing}")
-        try:
-            buffer = InferenceBuffer(**{name: arrays[name] for name in InferenceBuffer.field_names()})
-        except ValueError as error:
-            raise CheckpointError(f"{path}: {error}") from error
+        buffer = read_inference_buffer(path)
         return buffer if size is None else buffer.subsample(size, seed)
     if path.suffix not in (".hdf5", ".h5"):
         raise CheckpointError(f"{path}: expected a .hdf5 / .h5 (Meta Motivo) or .safetensors (sb3-latent) inference buffer")
