@@ -13,7 +13,7 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.nn import check_latents
 from sb3_latent.envs import parse_env_id, relabel
 from sb3_latent.envs import reward_kwargs as env_reward_kwargs
-from sb3_latent.envs.suite import is_integer
+from sb3_latent.envs.checks import is_integer
 
 
 def _env_id(env: str | gym.Env) -> str:

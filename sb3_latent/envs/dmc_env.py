@@ -11,7 +11,8 @@ from gymnasium.utils import EzPickle
 from shimmy.dm_control_compatibility import DmControlCompatibilityV0
 from shimmy.utils.dm_env import dm_env_step2gym_step
 
-from sb3_latent.envs.suite import check_action, make_physics_env
+from sb3_latent.envs.checks import check_action
+from sb3_latent.envs.suite import make_physics_env
 
 NON_FINITE_OBSERVATION = "the observation holds entries beyond float32's range (the physics diverged)"
 

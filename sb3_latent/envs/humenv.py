@@ -23,7 +23,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from sb3_latent.envs.suite import check_action, check_num_envs, check_state, copy_seeds, is_integer
+from sb3_latent.envs.checks import check_action, check_num_envs, check_state, copy_seeds, is_integer
 
 DOMAIN = "humenv"
 EPISODE_STEPS = 300

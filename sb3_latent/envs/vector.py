@@ -12,16 +12,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sb3_latent.envs import pointmass
+from sb3_latent.envs.checks import check_action, check_num_envs, check_state, copy_seeds, is_integer
 from sb3_latent.envs.dmc_env import NON_FINITE_OBSERVATION, flatten_observation
-from sb3_latent.envs.suite import (
-    EPISODE_STEPS,
-    check_action,
-    check_num_envs,
-    check_state,
-    copy_seeds,
-    is_integer,
-    make_physics_env,
-)
+from sb3_latent.envs.suite import EPISODE_STEPS, make_physics_env
 
 
 def physics_stepper(physics: engine.Physics, n_sub_steps: int) -> Callable[[], None]:
