@@ -21,7 +21,7 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.nn import check_latents
 from sb3_latent.bfm.pretrained import bfm_folder, resolve_bfm
 from sb3_latent.bfm.zero_shot import task_reward_weights
-from sb3_latent.envs import DMCTaskEnv, domains_with_envs, env_id, parse_env_id, reward_kwargs, task_names
+from sb3_latent.envs import DMCTaskEnv, add_registrar, domains_with_envs, env_id, parse_env_id, reward_kwargs, task_names
 
 
 def latent_env_id(domain: str, task: str) -> str:
@@ -32,7 +32,8 @@ def latent_env_id(domain: str, task: str) -> str:
 def register_latent_envs() -> None:
     """Register the latent env ``sb3_latent/<domain>-<task>-latent-v0`` of each of the 19 tasks, of
     HumEnv's 54 when humenv is installed, and of the registered ones (:func:`~sb3_latent.envs.register_task`):
-    :class:`BFMLatentEnv` on the shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``."""
+    :class:`BFMLatentEnv` on the shipped model of the domain by default, any other with ``gym.make(id, bfm=path)``.
+    :func:`~sb3_latent.envs.register_envs` calls it (this module adds it as a registrar)."""
     for domain in domains_with_envs():
         for task in task_names(domain):
             latent_id = latent_env_id(domain, task)
@@ -41,6 +42,9 @@ def register_latent_envs() -> None:
                 gym.register(
                     id=latent_id, entry_point="sb3_latent.latent_env:BFMLatentEnv", kwargs={"task_env": env_id(domain, task)}
                 )
+
+
+add_registrar(register_latent_envs)  # register_envs, for a task registered later too (register_task)
 
 
 #: Wrappers that change no observation, reward or action (they end episodes, check the API or

@@ -20,6 +20,7 @@ from dm_control.rl import control
 from dm_control.suite import cheetah, quadruped, walker
 
 from sb3_latent.envs import pointmass
+from sb3_latent.envs.registration import register_envs
 from sb3_latent.envs.suite import REGISTERED_TASKS, TASKS, domain_physics, env_id, make_physics_env, task_names
 
 #: A reward: ``reward(physics, action) -> float``, called on the domain's dm_control Physics
@@ -235,12 +236,7 @@ def register_task(domain: str, name: str, reward: Reward, batched_reward: Batche
             f"got {type(batched_reward).__name__}"
         )
     REGISTERED_TASKS[domain][name] = RegisteredTask(domain, name, reward, batched_reward)
-    # Imported here: the package imports this module, and the latent env imports the package.
-    from sb3_latent.envs import register_envs
-    from sb3_latent.latent_env import register_latent_envs
-
-    register_envs()
-    register_latent_envs()
+    register_envs()  # its task env, and its latent env (the registrar of sb3_latent.latent_env)
     return env_id(domain, name)
 
 
