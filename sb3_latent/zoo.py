@@ -20,7 +20,10 @@ import optuna
 import rl_zoo3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_latent.baselines import TD3Z, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual
 from sb3_latent.cli import command_name, exit_on_bad_input, split_debug_flag
+from sb3_latent.lola import LoLA
+from sb3_latent.rela import ReLA
 from sb3_latent.zoo_safety import harden_zoo
 
 #: Where the YAML files live: the repository's top-level ``zoo_hyperparams/``.
@@ -56,10 +59,6 @@ def _identity(params: dict[str, Any]) -> dict[str, Any]:
 
 def algorithms() -> dict[str, type[BaseAlgorithm]]:
     """Our zoo algorithm names (paper Table 1 / Table 5) and their classes."""
-    from sb3_latent.baselines import TD3Z, ReLAa, TD3Init, TD3WarmStart, TD3WarmStartResidual
-    from sb3_latent.lola import LoLA
-    from sb3_latent.rela import ReLA
-
     return {
         "lola": LoLA,
         "rela": ReLA,
@@ -89,12 +88,11 @@ SAMPLERS: dict[str, Callable[..., dict[str, Any]]] = {
 
 
 def register_zoo() -> None:
-    """Add our envs and algorithms to rl-zoo3's tables, and make rl-zoo3 run no code from the
-    files it reads (:mod:`sb3_latent.zoo_safety`); idempotent."""
+    """Add our algorithms to rl-zoo3's tables (our envs are registered by importing the package,
+    which importing this module does first), and make rl-zoo3 run no code from the files it reads
+    (:mod:`sb3_latent.zoo_safety`); idempotent."""
     import rl_zoo3.hyperparams_opt as zoo_opt
     from rl_zoo3.utils import ALGOS
-
-    import sb3_latent  # noqa: F401  (registers the envs)
 
     harden_zoo()
     ALGOS.update(algorithms())

@@ -49,6 +49,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
@@ -71,6 +72,8 @@ from sb3_latent.bfm.psm import PSMModel, PSMTrainer
 from sb3_latent.bfm.trainer import TRAINER_FILE, BaseTrainer, NonFiniteTrainingError
 from sb3_latent.bfm.zero_shot import evaluate_latents, infer_task_z
 from sb3_latent.cli import ArgumentParser, int_at_least, run_cli, unused_name
+from sb3_latent.data.exorl import load_transitions
+from sb3_latent.envs import TASKS, env_id
 
 #: model name -> (frozen model class, trainer class)
 MODELS: dict[str, tuple[type[BaseBFM], type[BaseTrainer]]] = {
@@ -165,11 +168,6 @@ def build_parser() -> ArgumentParser:
 def load_dataset(folders: list[str], max_episodes: int | None, domain: str | None = None):
     """The transitions of every folder, concatenated; folders whose widths disagree with each
     other, or with ``domain``'s env, are named."""
-    import gymnasium as gym
-
-    from sb3_latent.data.exorl import load_transitions
-    from sb3_latent.envs import TASKS, env_id
-
     parts = [load_transitions(folder, max_episodes=max_episodes) for folder in folders]
     if domain is not None:
         env = gym.make(env_id(domain, TASKS[domain][0]))
@@ -354,8 +352,6 @@ def _lineage(
 
 def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the CLI's checks, in the order they run)
     """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
-    from sb3_latent.envs import TASKS, env_id
-
     try:
         # Before anything is read: a paper-sized dataset takes minutes to load.
         torch.empty(0, device=args.device)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_latent.cli import ArgumentParser, run_cli
-from sb3_latent.data.exorl import Transitions
+from sb3_latent.data.exorl import Transitions, load_transitions
 from sb3_latent.envs.pointmass import ARENA_HALF_SIZE, ROOM_NAMES, WALL_HALF_LENGTH, WALL_HALF_THICKNESS, room_of
 
 __all__ = [
@@ -158,8 +158,6 @@ def plot_positions(
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_latent.data.coverage BUFFER_DIR [--png PATH]``: print a dataset's coverage."""
-    from sb3_latent.data.exorl import load_transitions
-
     parser = ArgumentParser(description="Coverage of a pointmass-maze dataset (ExoRL layout).")
     parser.add_argument("dataset", help="a buffer folder of *.npz episodes")
     parser.add_argument("--png", default=None, help="also draw the visited positions here")
