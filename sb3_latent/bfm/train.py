@@ -47,12 +47,12 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger, configure
 from tqdm import tqdm
 
 from sb3_latent.bfm.base import BaseBFM
@@ -350,10 +350,36 @@ def _lineage(
     return {"updates": updates, "runs": runs}
 
 
-def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the CLI's checks, in the order they run)
-    """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``."""
+#: How a run starts: from scratch; from OUT's checkpoint (``--resume``); from another run's
+#: checkpoint, weights and trainer state (``--init-from RUN/checkpoint``, a fork); or from an
+#: exported model, weights only (``--init-from MODEL``, a continuation).
+StartKind = Literal["fresh", "resume", "fork", "continuation"]
+
+#: The zero-shot returns along training, one row per evaluation and task.
+ZERO_SHOT_FILE = "zero_shot.csv"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """Where a run writes and what it starts from, as :func:`_plan_run` found them.
+
+    :param out: the run folder, ``--out``.
+    :param checkpoint: its checkpoint folder, ``OUT/checkpoint``.
+    :param init_from: the folder ``--init-from`` names, where the run starts from it (``None``
+        otherwise, as for a ``--resume`` once OUT has a checkpoint).
+    :param kind: how the run starts.
+    """
+
+    out: Path
+    checkpoint: Path
+    init_from: Path | None
+    kind: StartKind
+
+
+def _set_up_torch(args: argparse.Namespace) -> None:
+    """Refuse an unusable ``--device`` before anything is read (a paper-sized dataset takes
+    minutes to load), then set the threads, the matmul precision and the seed."""
     try:
-        # Before anything is read: a paper-sized dataset takes minutes to load.
         torch.empty(0, device=args.device)
     except (RuntimeError, AssertionError) as error:
         raise SystemExit(f"--device {args.device!r} is not usable here ({error})") from error
@@ -361,17 +387,22 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
         torch.set_num_threads(args.threads)
     torch.set_float32_matmul_precision(args.matmul_precision)
     torch.manual_seed(args.seed)
+
+
+def _plan_run(args: argparse.Namespace) -> RunPlan:
+    """Check ``--out``, ``--resume`` and ``--init-from`` against what the folders hold (after
+    putting back a checkpoint whose save was killed) and tell how the run starts."""
     out = Path(args.out)
-    checkpoint_dir = out / "checkpoint"
-    recover_interrupted_save(checkpoint_dir)
-    if checkpoint_dir.exists() and not args.resume:
-        raise SystemExit(f"{checkpoint_dir} exists: pass --resume to continue that run, or choose another --out")
-    if args.init_from and Path(args.init_from).resolve() == checkpoint_dir.resolve():
+    checkpoint = out / "checkpoint"
+    recover_interrupted_save(checkpoint)
+    if checkpoint.exists() and not args.resume:
+        raise SystemExit(f"{checkpoint} exists: pass --resume to continue that run, or choose another --out")
+    if args.init_from and Path(args.init_from).resolve() == checkpoint.resolve():
         raise SystemExit(
             f"--init-from {args.init_from} is OUT's own checkpoint: --resume alone continues it; give a fork another --out"
         )
     # --resume wins once OUT has a checkpoint, so an --init-from run resumes with its own command plus --resume.
-    init_from = bfm_folder(args.init_from) if args.init_from and not (args.resume and checkpoint_dir.exists()) else None
+    init_from = bfm_folder(args.init_from) if args.init_from and not (args.resume and checkpoint.exists()) else None
     # An exported model (no trainer state) is continued from its weights; a run's checkpoint is forked.
     continuation = init_from is not None and not (init_from / TRAINER_FILE).is_file()
     if continuation and ((init_from / "checkpoint" / TRAINER_FILE).is_file() or not (init_from / CONFIG_FILE).is_file()):
@@ -387,10 +418,18 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
         init_from is not None and init_from.resolve() in (out.resolve(), *out.resolve().parents)
     ):
         raise SystemExit(f"--out {out} is a model's checkpoint folder (or inside one): choose a new folder for the run")
-    if init_from is None and args.resume and not (checkpoint_dir / TRAINER_FILE).is_file():
-        what = "has no trainer state (an exported model cannot be resumed)" if checkpoint_dir.exists() else "does not exist"
-        raise SystemExit(f"--resume: {checkpoint_dir} {what}; check --out, or start a new run without --resume")
+    if init_from is None and args.resume and not (checkpoint / TRAINER_FILE).is_file():
+        what = "has no trainer state (an exported model cannot be resumed)" if checkpoint.exists() else "does not exist"
+        raise SystemExit(f"--resume: {checkpoint} {what}; check --out, or start a new run without --resume")
+    if init_from is not None:
+        kind: StartKind = "continuation" if continuation else "fork"
+    else:
+        kind = "resume" if args.resume else "fresh"
+    return RunPlan(out, checkpoint, init_from, kind)
 
+
+def _eval_tasks(args: argparse.Namespace) -> list[str]:
+    """The tasks of ``--eval-tasks``, checked to be tasks of ``--domain``."""
     if args.domain not in TASKS:
         raise SystemExit(f"--domain {args.domain!r}: expected one of {sorted(TASKS)}")
     tasks = (
@@ -403,16 +442,27 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
     unknown = [t for t in tasks if t not in TASKS[args.domain]]
     if unknown:
         raise SystemExit(f"--eval-tasks: {unknown} are not tasks of {args.domain}; expected some of {TASKS[args.domain]}")
+    return tasks
 
-    model_cls, trainer_cls = MODELS[args.model]
+
+def _config_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--set`` values, typed, each checked in its field's domain (discount in (0, 1), sizes
+    >= 1, ...) on the ``--preset`` config, before the data is read."""
+    config_class = MODELS[args.model][0].config_class
     try:
-        overrides = parse_overrides(model_cls.config_class, args.overrides)
+        overrides = parse_overrides(config_class, args.overrides)
     except ValueError as error:
         raise SystemExit(str(error)) from error
-    try:  # each value in its field's domain (discount in (0, 1), sizes >= 1, ...), before the data is read
-        model_cls.config_class.preset(args.preset, args.domain, **overrides)
+    try:
+        config_class.preset(args.preset, args.domain, **overrides)
     except ValueError as error:
         raise SystemExit(f"--set: {error}") from error
+    return overrides
+
+
+def _read_data(args: argparse.Namespace) -> tuple[OfflineReplay, InferenceBuffer]:
+    """The ``--dataset`` transitions as the replay the run samples, and the ``--inference-buffer-size``
+    of them (drawn with ``--seed``) that a new model keeps for reward inference."""
     data = load_dataset(args.dataset, args.max_episodes, args.domain)
     replay = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"], device=args.device)
     buffer = InferenceBuffer(
@@ -421,107 +471,133 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
         next_observation=data["next_observation"],
         next_physics=data["next_physics"],
     ).subsample(args.inference_buffer_size, seed=args.seed)
+    return replay, buffer
 
-    datasets = [str(Path(folder).resolve()) for folder in args.dataset]
-    if args.resume and init_from is None:
-        exported = load_bfm(checkpoint_dir, expected_kind=model_cls.kind)
-        # "The same command with --resume" is the way to resume: its --set must agree with the
-        # checkpoint's config, which the resumed run keeps.
-        changed = {k: v for k, v in overrides.items() if getattr(exported.config, k) != v}
-        if changed:
-            was = {k: getattr(exported.config, k) for k in changed}
-            raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {checkpoint_dir}'s {was}")
-        recorded = json.loads((out / RUN_FILE).read_text())["dataset"] if (out / RUN_FILE).is_file() else datasets
-        if recorded != datasets:
-            raise SystemExit(f"--resume keeps the run's data: --dataset {datasets} differs from {recorded} ({out / RUN_FILE})")
-        if exported.preset is not None and exported.preset != args.preset:
-            raise SystemExit(
-                f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {checkpoint_dir}'s "
-                f"{exported.preset!r}"
-            )
-        model, trainer = _restore(model_cls, trainer_cls, checkpoint_dir, exported, exported.config, args, replay)
-    elif init_from is not None:
-        try:
-            exported = load_bfm(init_from, expected_kind=model_cls.kind)
-        except CheckpointError as error:
-            raise SystemExit(f"--init-from: {error}") from error
-        if exported.domain is not None and exported.domain != args.domain:
-            raise SystemExit(f"--init-from {init_from}: a model of domain {exported.domain!r}; --domain is {args.domain!r}")
-        config = dataclasses.replace(exported.config, **overrides)
-        changed = {
-            name: (getattr(exported.config, name), getattr(config, name))
-            for name in ARCHITECTURE_FIELDS
-            if hasattr(config, name) and getattr(exported.config, name) != getattr(config, name)
-        }
-        if changed:
-            raise SystemExit(
-                f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, "
-                "asked)"
-            )
-        if continuation:
-            model, trainer = _continue(model_cls, trainer_cls, init_from, exported, config, args, replay)
-        elif (exported.config.weight_ema > 0) != (config.weight_ema > 0):
-            # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
-            raise SystemExit(
-                f"--init-from {init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight "
-                "average on or off; keep it > 0 or 0"
-            )
-        else:
-            model, trainer = _restore(model_cls, trainer_cls, init_from, exported, config, args, replay)
-    else:
+
+def _resumed_checkpoint(args: argparse.Namespace, plan: RunPlan, overrides: dict[str, Any], datasets: list[str]) -> BaseBFM:
+    """OUT's checkpoint, which ``--resume`` goes on from; refused unless the command keeps its
+    ``--set`` values, the run's ``--dataset`` (recorded in ``run.json``) and its ``--preset``."""
+    exported = load_bfm(plan.checkpoint, expected_kind=MODELS[args.model][0].kind)
+    # "The same command with --resume" is the way to resume: its --set must agree with the
+    # checkpoint's config, which the resumed run keeps.
+    changed = {k: v for k, v in overrides.items() if getattr(exported.config, k) != v}
+    if changed:
+        was = {k: getattr(exported.config, k) for k in changed}
+        raise SystemExit(f"--resume keeps the checkpoint's config: --set {changed} differs from {plan.checkpoint}'s {was}")
+    run_file = plan.out / RUN_FILE
+    recorded = json.loads(run_file.read_text())["dataset"] if run_file.is_file() else datasets
+    if recorded != datasets:
+        raise SystemExit(f"--resume keeps the run's data: --dataset {datasets} differs from {recorded} ({run_file})")
+    if exported.preset is not None and exported.preset != args.preset:
+        raise SystemExit(
+            f"--resume keeps the checkpoint's config: --preset {args.preset} differs from {plan.checkpoint}'s "
+            f"{exported.preset!r}"
+        )
+    return exported
+
+
+def _init_from_model(args: argparse.Namespace, init_from: Path, overrides: dict[str, Any]) -> tuple[BaseBFM, Any]:
+    """The model ``--init-from`` names, and the config the run trains it with (its own with the
+    ``--set`` changes); refused if it is of another domain or the changes touch its architecture."""
+    try:
+        exported = load_bfm(init_from, expected_kind=MODELS[args.model][0].kind)
+    except CheckpointError as error:
+        raise SystemExit(f"--init-from: {error}") from error
+    if exported.domain is not None and exported.domain != args.domain:
+        raise SystemExit(f"--init-from {init_from}: a model of domain {exported.domain!r}; --domain is {args.domain!r}")
+    config = dataclasses.replace(exported.config, **overrides)
+    changed = {
+        name: (getattr(exported.config, name), getattr(config, name))
+        for name in ARCHITECTURE_FIELDS
+        if hasattr(config, name) and getattr(exported.config, name) != getattr(config, name)
+    }
+    if changed:
+        raise SystemExit(
+            f"--init-from {init_from}: --set may change training hyperparameters, not the architecture: {changed} (was, asked)"
+        )
+    return exported, config
+
+
+def _start(
+    args: argparse.Namespace, plan: RunPlan, overrides: dict[str, Any], replay: OfflineReplay, datasets: list[str]
+) -> tuple[BaseBFM, BaseTrainer, BaseBFM | None]:
+    """The model the run trains and its trainer, as :data:`StartKind` says, and the checkpoint or
+    exported model they go on from (``None`` for a fresh run)."""
+    model_cls, trainer_cls = MODELS[args.model]
+    if plan.kind == "fresh":
         config = model_cls.config_class.preset(args.preset, args.domain, **overrides)
         _check_size(model_cls, config, replay)
         model = model_cls(replay.obs_dim, replay.action_dim, config, domain=args.domain, preset=args.preset).to(args.device)
-        trainer = trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision)
-    # A resumed run or a continuation keeps the inference buffer (and so the z_r) of the model it goes on from.
-    kept_buffer = exported.inference_buffer if (continuation or (args.resume and init_from is None)) else None
-    model.set_inference_buffer(kept_buffer if kept_buffer is not None else buffer)
-    out.mkdir(parents=True, exist_ok=True)
-    command = "python -m sb3_latent.bfm.train " + shlex.join(argv) + "\n"
-    lineage = _lineage(
-        exported.lineage if init_from is not None or args.resume else None,
-        trainer.num_updates,
-        command.strip(),
-        args.data_command,
-        None if init_from is None else args.init_from,
-    )
-    # A restarted or resumed run keeps what an interrupted one wrote in OUT: its commands, and
-    # its CSV log (SB3's CSV writer truncates the file it opens), moved aside under this run's first update.
-    earlier = (out / "command.txt").read_text() if (out / "command.txt").is_file() else ""
-    if init_from is not None:
-        earlier += (
-            f"# initialised from {init_from} at {trainer.num_updates} updates, config {dataclasses.asdict(model.config)}:\n"
+        return model, trainer_cls(model, seed=args.seed, compile=args.compile, precision=args.precision), None
+    if plan.kind == "resume":
+        exported = _resumed_checkpoint(args, plan, overrides, datasets)
+        return (*_restore(model_cls, trainer_cls, plan.checkpoint, exported, exported.config, args, replay), exported)
+    exported, config = _init_from_model(args, plan.init_from, overrides)
+    if plan.kind == "continuation":
+        return (*_continue(model_cls, trainer_cls, plan.init_from, exported, config, args, replay), exported)
+    if (exported.config.weight_ema > 0) != (config.weight_ema > 0):
+        # The weight average is part of the saved trainer state: it can change its decay, not appear or vanish.
+        raise SystemExit(
+            f"--init-from {plan.init_from}: weight_ema {exported.config.weight_ema} -> {config.weight_ema} turns the weight "
+            "average on or off; keep it > 0 or 0"
         )
-    elif trainer.num_updates:
-        earlier = (earlier or "# (no command.txt was found)\n") + f"# resumed at {trainer.num_updates} updates:\n"
+    return (*_restore(model_cls, trainer_cls, plan.init_from, exported, config, args, replay), exported)
+
+
+def _write_run_folder(plan: RunPlan, command: str, config: Any, updates: int, datasets: list[str]) -> None:
+    """Write what OUT records of a run that starts at ``updates`` with the model config
+    ``config``: ``command.txt`` (after the commands an interrupted or resumed run left there, and
+    a line on how this one starts), ``config.json`` and ``run.json`` (its data). The CSV log of an
+    earlier attempt (SB3's CSV writer truncates the file it opens) is moved aside under this run's
+    first update, and the zero-shot rows after it (which this run evaluates again) too."""
+    plan.out.mkdir(parents=True, exist_ok=True)
+    earlier = (plan.out / "command.txt").read_text() if (plan.out / "command.txt").is_file() else ""
+    if plan.init_from is not None:
+        earlier += f"# initialised from {plan.init_from} at {updates} updates, config {dataclasses.asdict(config)}:\n"
+    elif updates:
+        earlier = (earlier or "# (no command.txt was found)\n") + f"# resumed at {updates} updates:\n"
     elif earlier:
         earlier += "# restarted from scratch (no checkpoint was left):\n"
-    command = earlier + command
-    previous_log = out / "logs" / "progress.csv"
+    previous_log = plan.out / "logs" / "progress.csv"
     if previous_log.exists():
-        previous_log.rename(unused_name(previous_log.with_name(f"progress_until_{trainer.num_updates}.csv")))
-    eval_file = out / "zero_shot.csv"
-    _set_aside_rows_after(eval_file, trainer.num_updates)
-    (out / "command.txt").write_text(command)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(model.config), indent=2))
-    (out / RUN_FILE).write_text(json.dumps({"dataset": datasets}, indent=2))
-    logger = configure(str(out / "logs"), ["csv", "tensorboard"])
+        previous_log.rename(unused_name(previous_log.with_name(f"progress_until_{updates}.csv")))
+    _set_aside_rows_after(plan.out / ZERO_SHOT_FILE, updates)
+    (plan.out / "command.txt").write_text(earlier + command + "\n")
+    (plan.out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    (plan.out / RUN_FILE).write_text(json.dumps({"dataset": datasets}, indent=2))
 
-    def evaluate() -> None:
-        exported = trainer.export_model()
-        rows = []
-        for task in tasks:
-            task_id = env_id(args.domain, task)
-            returns = evaluate_latents(exported, task_id, infer_task_z(exported, task_id), args.eval_episodes, seed=args.seed)
-            logger.record(f"zero_shot/{task}", float(returns.mean()))
-            rows.append([trainer.num_updates, task, float(returns.mean()), float(returns.std())])
-        new_file = not eval_file.exists()
-        with eval_file.open("a", newline="") as f:
-            writer = csv.writer(f)
-            if new_file:
-                writer.writerow(["updates", "task", "return_mean", "return_std"])
-            writer.writerows(rows)
 
+def _evaluate(args: argparse.Namespace, trainer: BaseTrainer, tasks: list[str], logger: Logger, eval_file: Path) -> None:
+    """Log the zero-shot return of the model as trained so far on each of ``tasks``
+    (``--eval-episodes`` episodes) and append it to ``eval_file``, one row per task."""
+    exported = trainer.export_model()
+    rows = []
+    for task in tasks:
+        task_id = env_id(args.domain, task)
+        returns = evaluate_latents(exported, task_id, infer_task_z(exported, task_id), args.eval_episodes, seed=args.seed)
+        logger.record(f"zero_shot/{task}", float(returns.mean()))
+        rows.append([trainer.num_updates, task, float(returns.mean()), float(returns.std())])
+    new_file = not eval_file.exists()
+    with eval_file.open("a", newline="") as f:
+        writer = csv.writer(f)
+        if new_file:
+            writer.writerow(["updates", "task", "return_mean", "return_std"])
+        writer.writerows(rows)
+
+
+def _train(
+    args: argparse.Namespace,
+    plan: RunPlan,
+    trainer: BaseTrainer,
+    replay: OfflineReplay,
+    tasks: list[str],
+    lineage: dict[str, Any],
+) -> None:
+    """The training loop, up to ``--steps`` updates: the losses logged every ``--log-every``,
+    the zero-shot returns every ``--eval-every``, a checkpoint (with ``lineage`` and the trainer
+    state) every ``--checkpoint-every`` and at the end. A run that starts at ``--steps`` (a
+    continuation of 0 updates) saves the model it starts from, with its lineage."""
+    logger = configure(str(plan.out / "logs"), ["csv", "tensorboard"])
     wall_before, start = lineage["runs"][-1].get("wall_s", 0.0), time.time()
 
     def save() -> None:
@@ -529,17 +605,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
         lineage["runs"][-1]["wall_s"] = round(wall_before + time.time() - start, 1)
         exported = trainer.export_model()
         exported.lineage = lineage
-        exported.save(checkpoint_dir, extra_files={TRAINER_FILE: trainer.state_tensors()})
+        exported.save(plan.checkpoint, extra_files={TRAINER_FILE: trainer.state_tensors()})
 
-    batch_size = model.config.batch_size
-    if trainer.num_updates == args.steps:  # a continuation of 0 updates: the exported model, with its lineage
+    batch_size = trainer.model.config.batch_size
+    if trainer.num_updates == args.steps:
         save()
     with tqdm(total=args.steps, initial=trainer.num_updates, desc=f"{args.model} pretraining", unit="upd") as bar:
         while trainer.num_updates < args.steps:
             try:
                 losses = trainer.update(replay.sample(batch_size, trainer.generator))
             except NonFiniteTrainingError as error:
-                kept = f"{checkpoint_dir} keeps the last good one" if checkpoint_dir.exists() else "no checkpoint written"
+                kept = f"{plan.checkpoint} keeps the last good one" if plan.checkpoint.exists() else "no checkpoint written"
                 raise SystemExit(f"{error}; {kept}") from error
             if not losses:  # skipped: a non-finite loss or gradient (counted by the trainer)
                 continue
@@ -551,14 +627,44 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:  # noqa: C901 (the C
                 logger.record("train/nonfinite_skipped_steps", sum(trainer.nonfinite_steps.values()))
                 logger.record("time/updates_per_s", bar.format_dict["rate"] or 0.0)
             if tasks and step % args.eval_every == 0:
-                evaluate()
+                _evaluate(args, trainer, tasks, logger, plan.out / ZERO_SHOT_FILE)
             if step % args.checkpoint_every == 0 or step == args.steps:
                 save()
             if step % args.log_every == 0 or step % args.eval_every == 0:
                 logger.record("time/updates", step)
                 logger.dump(step)
-    tqdm.write(f"done: {trainer.num_updates} updates in {time.time() - start:.0f} s; model at {checkpoint_dir}")
-    return checkpoint_dir
+    tqdm.write(f"done: {trainer.num_updates} updates in {time.time() - start:.0f} s; model at {plan.checkpoint}")
+
+
+def run(args: argparse.Namespace, argv: list[str]) -> Path:
+    """Train as ``args`` says; ``argv`` (the arguments ``args`` was parsed from) goes into ``command.txt``.
+
+    Every argument is checked before the data is read, and the data before the run folder is
+    written; the run then trains (:func:`_train`).
+
+    :return: the run's checkpoint folder.
+    """
+    _set_up_torch(args)
+    plan = _plan_run(args)
+    tasks = _eval_tasks(args)
+    overrides = _config_overrides(args)
+    replay, buffer = _read_data(args)
+    datasets = [str(Path(folder).resolve()) for folder in args.dataset]
+    model, trainer, exported = _start(args, plan, overrides, replay, datasets)
+    # A resumed run or a continuation keeps the inference buffer (and so the z_r) of the model it goes on from.
+    kept_buffer = exported.inference_buffer if plan.kind in ("resume", "continuation") else None
+    model.set_inference_buffer(kept_buffer if kept_buffer is not None else buffer)
+    command = "python -m sb3_latent.bfm.train " + shlex.join(argv)
+    lineage = _lineage(
+        None if exported is None else exported.lineage,
+        trainer.num_updates,
+        command,
+        args.data_command,
+        None if plan.init_from is None else args.init_from,
+    )
+    _write_run_folder(plan, command, model.config, trainer.num_updates, datasets)
+    _train(args, plan, trainer, replay, tasks, lineage)
+    return plan.checkpoint
 
 
 @contextlib.contextmanager
