@@ -19,7 +19,7 @@ What a zip can make ``load`` do is bounded by what it can name:
   enums, namedtuples, numpy scalar types) or a class of rebuildable objects: never a function, never an import that runs a
   module's ``__main__``;
 - an object (built without ``__init__``, its attributes set from the zip) only of an SB3
-  action-noise or schedule class, or of rl-zoo3's schedules.
+  action-noise or schedule class, of rl-zoo3's schedules, or of a :class:`PlainState` class.
 """
 
 from __future__ import annotations
@@ -66,16 +66,21 @@ def _class_bases() -> tuple[type, ...]:
     return (BasePolicy, BaseBuffer, torch.optim.Optimizer, torch.nn.Module, enum.Enum, tuple, np.generic)
 
 
+class PlainState:
+    """Base of this package's small objects that a zip holds by their attributes, plain data only
+    (numbers, strings, lists, dicts, None), rebuilt on load without ``__init__`` (ReLA's remedies)."""
+
+
 @functools.cache
 def _object_classes() -> tuple[type, ...]:
-    """The classes whose instances are saved by attributes: SB3's action noises and schedules."""
+    """The classes whose instances are saved by attributes: SB3's action noises and schedules, and :class:`PlainState`."""
     from stable_baselines3.common import utils
     from stable_baselines3.common.noise import ActionNoise
 
     schedules = tuple(
         getattr(utils, name) for name in ("FloatSchedule", "ConstantSchedule", "LinearSchedule") if hasattr(utils, name)
     )
-    return (ActionNoise, *schedules)
+    return (ActionNoise, *schedules, PlainState)
 
 
 def _is_object_class(cls: type) -> bool:
