@@ -18,8 +18,8 @@ from sb3_latent.bfm import CheckpointError, FBModel, InferenceBuffer, bfm_finger
 from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
-from sb3_latent.rela import rela as rela_module
-from sb3_latent.rela.rela import pooled_std, residual_fit, return_gate_accepts, return_gate_min_gain, z_step_accepted
+from sb3_latent.rela import remedies as remedies_module
+from sb3_latent.rela.remedies import pooled_std, residual_fit, return_gate_accepts, return_gate_min_gain, z_step_accepted
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -322,8 +322,8 @@ def test_z_acceptance_never_lets_the_estimate_drop(bfm, mode):
     assert moved, "every step rejected: the test checks nothing"
     for before, after in moved:
         assert after >= before - 1e-5 * (1 + abs(before))  # rounding of two ways to compute the same value
-    assert tested.z_rejections == len(steps) - len(moved) > 0
-    assert tested.logger.name_to_value["train/z_rejected"] == tested.z_rejections
+    assert tested.acceptance.rejections == len(steps) - len(moved) > 0
+    assert tested.logger.name_to_value["train/z_rejected"] == tested.acceptance.rejections
     assert np.linalg.norm(tested.z) == pytest.approx(np.sqrt(bfm.z_dim), rel=1e-5)
 
 
@@ -336,7 +336,7 @@ def test_z_acceptance_that_accepts_every_step_changes_nothing(bfm, mode):
     plain.learn(100)
     tested = ReLA("BFMPolicy", ENV_ID, bfm=bfm, z_acceptance=mode, z_acceptance_tol=1e9, **common)
     tested.learn(100)
-    assert tested.z_rejections == 0
+    assert tested.acceptance.rejections == 0
     assert tested.logger.name_to_value["train/z_rejected"] == 0
     np.testing.assert_array_equal(tested.z, plain.z)
     assert not np.allclose(plain.z, plain.z_r)
@@ -385,7 +385,7 @@ def test_residual_fit_step_scales_each_z_step_by_the_fit(bfm, monkeypatch, fit, 
     plain = ReLA("BFMPolicy", ENV_ID, bfm=bfm, **common)
     plain.learn(60)
     fits, batches = [], []
-    monkeypatch.setattr(rela_module, "residual_fit", lambda *args: fits.append(args) or fit)
+    monkeypatch.setattr(remedies_module, "residual_fit", lambda *args: fits.append(args) or fit)
     scaled = ReLA("BFMPolicy", ENV_ID, bfm=bfm, residual_fit_step=True, **common)
     sample, td_target, targets = scaled.replay_buffer.sample, scaled.policy.td_target, []
     scaled.replay_buffer.sample = lambda *args, **kwargs: batches.append(sample(*args, **kwargs)) or batches[-1]
@@ -417,7 +417,7 @@ def test_residual_fit_step_moves_z_by_the_fit_of_the_step(bfm):
     with torch.no_grad():
         model.actor.z.copy_(z_step)
     target, base = torch.linspace(-1.0, 1.0, 32).unsqueeze(1), torch.full((32, 1), 2.0)
-    rho = model._scale_z_step(z_before, base, base + 0.5 * target, base + target)
+    rho = model.fit_step.scale(model.actor.z, z_before, base, base + 0.5 * target, base + target)
     assert rho == pytest.approx(0.75)
     torch.testing.assert_close(model.actor.z.detach(), z_before + 0.75 * (z_step - z_before))
 
@@ -452,10 +452,10 @@ def test_loaded_remedies_keep_acting(bfm, tmp_path):
         return model, ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gym.make(ENV_ID))
 
     model, loaded = saved_and_loaded(z_acceptance="base", z_acceptance_tol=1e-9)
-    assert loaded.z_rejections == model.z_rejections > 0
+    assert loaded.acceptance.rejections == model.acceptance.rejections > 0
     loaded.learn(40, reset_num_timesteps=False)
-    assert loaded.z_rejections > model.z_rejections
-    assert loaded.logger.name_to_value["train/z_rejected"] == loaded.z_rejections
+    assert loaded.acceptance.rejections > model.acceptance.rejections
+    assert loaded.logger.name_to_value["train/z_rejected"] == loaded.acceptance.rejections
 
     def cos_to_z_r(model: ReLA) -> float:
         return float(np.dot(model.z, model.z_r) / (np.linalg.norm(model.z) * np.linalg.norm(model.z_r)))
@@ -628,11 +628,11 @@ def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episode
     assert not torch.equal(steps[40]["trained"], steps[59]["trained"])  # the trained z moves within an episode
     replay = replay_gate(steps, episodes, torch.as_tensor(model.z_r), None, 0, [], margin)
     assert replay["deployments"] > 0 and replay["rejections"] > 0
-    assert model.gate_return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
-    assert model.gate_return_dof == replay["dof"]
+    assert model.gate.return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
+    assert model.gate.return_dof == replay["dof"]
     assert (replay["by_margin"] > 0) == (margin > 0)  # the margin rejects some candidate the plain gate deploys
-    assert model.gate_reference_episodes >= episodes and model.gate_deployments == replay["deployments"]
-    assert model.gate_reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
+    assert model.gate.reference_episodes >= episodes and model.gate.deployments == replay["deployments"]
+    assert model.gate.reference == pytest.approx(replay["reference"], abs=1e-4)  # Monitor rounds to 6 decimals
     np.testing.assert_array_equal(model.z, replay["deployed"].numpy())
     assert not np.allclose(model.z, model.policy.actor.z.detach().numpy())
     obs = np.stack([model.observation_space.sample() for _ in range(8)])
@@ -679,8 +679,8 @@ def test_return_gate_paired_duels_from_shared_reset_states(bfm):
             deployed, deployments = challenger, deployments + 1
         else:
             rejections += 1
-    assert deployments > 0 and rejections > 0 and model.gate_deployments == deployments
-    assert model.gate_reference == pytest.approx(reference_return, abs=1e-4)  # the last duel's
+    assert deployments > 0 and rejections > 0 and model.gate.deployments == deployments
+    assert model.gate.reference == pytest.approx(reference_return, abs=1e-4)  # the last duel's
     assert not np.allclose(starts[0], starts[1])  # each duel draws new reset seeds
     np.testing.assert_array_equal(model.z, deployed.numpy())
 
@@ -705,7 +705,7 @@ def test_return_gate_paired_restarts_a_duel_without_a_candidate_or_a_finite_refe
     z_r = torch.as_tensor(model.z_r)
     assert all(torch.equal(step["behaviour"], z_r) for episode in episodes for step in episode)
     assert not np.allclose(episodes[2][0]["obs"], episodes[0][0]["obs"])  # not the first duel's starts
-    assert model.gate_deployments == 0 and len(model.gate_duel_reference_returns) == 2  # the second duel's, played
+    assert model.gate.deployments == 0 and len(model.gate.duel_reference_returns) == 2  # the second duel's, played
 
 
 def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
@@ -714,16 +714,15 @@ def test_return_gate_paired_starts_a_new_duel_after_load(bfm, tmp_path):
     kwargs = dict(return_gate_episodes=2, return_gate_paired=True, action_noise=noise())
     model = gated_model(bfm, **kwargs)
     model.learn(20 * 7 + 7)  # in the second duel, after its candidate's first episode
-    assert len(model.gate_duel_reference_returns) == 2 and len(model.gate_candidate_returns) == 1
+    assert len(model.gate.duel_reference_returns) == 2 and len(model.gate.candidate_returns) == 1
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
-    for key in ("return_gate_paired", "gate_deployments", "gate_duel_seeds", "gate_duel_reference_returns"):
-        assert getattr(loaded, key) == getattr(model, key), key
+    assert loaded.return_gate_paired and vars(loaded.gate) == vars(model.gate)
     np.testing.assert_array_equal(loaded.z, model.z)
     recorder = GateRecorder()
     loaded.learn(20, reset_num_timesteps=False, callback=recorder)
     assert all(torch.equal(step["behaviour"], model.policy.z_deployed) for step in recorder.steps)
-    assert loaded.gate_duel_seeds != model.gate_duel_seeds and len(loaded.gate_duel_reference_returns) == 1
+    assert loaded.gate.duel_seeds != model.gate.duel_seeds and len(loaded.gate.duel_reference_returns) == 1
 
 
 def test_return_gate_waits_for_a_finite_reference(bfm):
@@ -733,9 +732,9 @@ def test_return_gate_waits_for_a_finite_reference(bfm):
     with pytest.warns(UserWarning, match="non-finite"):
         model.learn(200, callback=recorder)
     assert torch.equal(recorder.steps[25]["behaviour"], torch.as_tensor(model.z_r))  # the second episode is z_r's
-    assert model.gate_reference_episodes >= 1 and math.isfinite(model.gate_reference)
+    assert model.gate.reference_episodes >= 1 and math.isfinite(model.gate.reference)
     replay = replay_gate(recorder.steps, 1, torch.as_tensor(model.z_r), None, 0, [])
-    assert model.gate_deployments == replay["deployments"]
+    assert model.gate.deployments == replay["deployments"]
 
 
 def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
@@ -745,21 +744,51 @@ def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
     model.learn(230)
     model.save(tmp_path / "rela.zip")
     loaded = ReLA.load(tmp_path / "rela.zip", bfm=bfm, env=gated_env())
-    keys = ("return_gate", "return_gate_episodes", "gate_reference", "gate_reference_episodes", "gate_deployments")
-    for key in (*keys, "gate_candidate_returns", "return_gate_margin", "gate_return_ss", "gate_return_dof"):
+    for key in ("return_gate", "return_gate_episodes", "return_gate_margin"):
         assert getattr(loaded, key) == getattr(model, key), key
-    assert len(model.gate_candidate_returns) == 1  # saved between a candidate's two episodes
+    assert vars(loaded.gate) == vars(model.gate)  # its arguments, reference, counts, returns and their spread
+    assert len(model.gate.candidate_returns) == 1  # saved between a candidate's two episodes
     for key in ("z_deployed", "z_behaviour"):
         assert torch.equal(getattr(loaded.policy, key), getattr(model.policy, key)), key
     recorder = GateRecorder()
     loaded.learn(200, reset_num_timesteps=False, callback=recorder)
     assert torch.equal(recorder.steps[0]["behaviour"], model.policy.z_behaviour)
-    state = (model.policy.z_deployed, model.gate_reference, model.gate_reference_episodes, model.gate_candidate_returns)
-    replay = replay_gate(recorder.steps, 2, *state, margin=0.5, squares=model.gate_return_ss, dof=model.gate_return_dof)
-    assert loaded.gate_deployments == model.gate_deployments + replay["deployments"]
-    assert loaded.gate_reference == pytest.approx(replay["reference"], abs=1e-4)
-    assert loaded.gate_return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
+    state = (model.policy.z_deployed, model.gate.reference, model.gate.reference_episodes, model.gate.candidate_returns)
+    replay = replay_gate(recorder.steps, 2, *state, margin=0.5, squares=model.gate.return_ss, dof=model.gate.return_dof)
+    assert loaded.gate.deployments == model.gate.deployments + replay["deployments"]
+    assert loaded.gate.reference == pytest.approx(replay["reference"], abs=1e-4)
+    assert loaded.gate.return_ss == pytest.approx(replay["squares"], rel=1e-5, abs=1e-3)
     np.testing.assert_array_equal(loaded.z, replay["deployed"].numpy())
+
+
+def test_a_zip_of_the_earlier_flat_layout_resumes_its_remedies(bfm, tmp_path):
+    """Zips saved before the remedies were objects hold their state as flat attributes of ReLA (``gate_reference``,
+    ``z_rejections``...): loaded, the remedies resume it, and the flat attributes are gone."""
+    import json
+    import zipfile
+
+    from sb3_latent.rela.remedies import FLAT_STATE
+
+    model = gated_model(bfm, return_gate_episodes=2, z_acceptance="base", action_noise=noise())
+    model.learn(230)
+    assert model.gate.deployments > 0 and model.acceptance.rejections > 0
+    model.save(tmp_path / "rela.zip")
+    with zipfile.ZipFile(tmp_path / "rela.zip") as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    state = {**data.pop("gate")["state"], **data.pop("acceptance")["state"]}
+    data.update({flat: state[name] for flat, name in FLAT_STATE.items() if name in state})
+    for name in ("critic_warmup", "trust_region", "fit_step"):
+        del data[name]
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "flat.zip", "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    loaded = ReLA.load(tmp_path / "flat.zip", bfm=bfm, env=gated_env())
+    assert vars(loaded.gate) == vars(model.gate) and vars(loaded.acceptance) == vars(model.acceptance)
+    assert not any(hasattr(loaded, flat) for flat in FLAT_STATE)
+    loaded.learn(100, reset_num_timesteps=False)  # the gate goes on from its reference
+    assert loaded.gate.reference_episodes > 0 and loaded.acceptance.rejections > model.acceptance.rejections
 
 
 def test_return_gate_bad_arguments(bfm):

@@ -102,7 +102,8 @@ class ResidualLatentPolicy(BasePolicy):
         scratch (False, no-R).
     :param return_gate: ReLA's ``return_gate``: two more latents, ``z_deployed`` (the one
         :meth:`predict` acts with when ``deterministic=True``) and ``z_behaviour`` (the one it acts
-        with otherwise, i.e. while SB3 collects), which ReLA sets; without it both are the trained z.
+        with otherwise, i.e. while SB3 collects), which the gate sets
+        (:class:`~sb3_latent.rela.remedies.BaseReturnGate`); without it both are the trained z.
         Only with ``adapt="z"``.
     :param critic_arch: hidden layers of each critic MLP; default 2x64 for the residual
         critic, 2x1024 for one from scratch.
@@ -364,23 +365,6 @@ class ResidualLatentPolicy(BasePolicy):
         if base_values is not None:
             q = q + base_values
         return q.mean()
-
-    @th.no_grad()
-    def latent_value(self, obs: th.Tensor, state_parts: dict[str, th.Tensor] | None, with_residual: bool) -> float:
-        """The critic's estimate of the current latent at the states ``obs``, by which ReLA's
-        ``z_acceptance`` judges a z step: V(z) = E_s[psi(s, pi_z(s), z_r)^T w_r + Q_res_1(s, pi_z(s))]
-        (:meth:`actor_objective`, ``with_residual=True``) or the frozen base term alone,
-        E_s[psi(s, pi_z(s), z_r)^T w_r] (``with_residual=False``, needs ``residual_critic=True``).
-
-        :param obs: the states s, ``[n, obs_dim]``.
-        :param state_parts: the stored :meth:`next_state_parts` of ``obs``, if at hand (same value, less work).
-        :param with_residual: whether the residual critic's term is included.
-        """
-        actions, base = self.act_with_base_value(obs, state_parts)
-        if not with_residual:
-            assert base is not None, "the base term needs residual_critic=True"
-            return base.mean().item()
-        return self.actor_objective(obs, actions, base).item()
 
     # -- SB3 policy API ------------------------------------------------------------------
     def forward(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
