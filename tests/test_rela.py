@@ -832,6 +832,22 @@ def test_return_gate_bad_arguments(bfm):
         model.learn(10)
 
 
+def test_the_gated_zoo_config_is_the_default_one_with_the_return_gate(bfm):
+    """zoo_hyperparams/rela_gated.yml names the gated variant: rela.yml's default with the gate (and a longer budget),
+    for the same tasks, and ReLA takes its arguments."""
+    import yaml
+
+    from sb3_latent.zoo import ZOO_HYPERPARAMS_DIR
+
+    plain, gated = (yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{name}.yml").read_text()) for name in ("rela", "rela_gated"))
+    gate = {"return_gate": True, "return_gate_episodes": 3}
+    assert gated["default"] == {**plain["default"], **gate, "n_timesteps": gated["default"]["n_timesteps"]}
+    assert set(gated) - {"default"} <= set(plain) and ENV_ID in gated
+    arguments = {k: v for k, v in gated[ENV_ID].items() if k not in ("policy", "n_timesteps", "noise_type", "noise_std")}
+    model = ReLA("BFMPolicy", gated_env(), bfm=bfm, **{**arguments, "batch_size": 32})
+    assert isinstance(model.gate, remedies_module.ReturnGate) and model.gate.episodes == 3
+
+
 def test_warm_start_collects_with_the_zero_shot_policy(bfm):
     model = ReLA("BFMPolicy", ENV_ID, bfm=bfm, warm_start_steps=60, **FAST)
     model.learn(60)

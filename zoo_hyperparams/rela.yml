@@ -2,6 +2,8 @@
 # 2x64 residual critic. Paper: lr 1e-4, UTD in {1, 4, 8}, actor update every {1, 4} steps,
 # warm start {0, 5000} steps (not swept by -optimize at this budget: see sb3_latent.zoo).
 # `default` is the cpu budget (5 episodes: ReLA trains at tens of steps/s on 2 CPU cores).
+# The gated variant (return_gate, an early-drop remedy the paper does not have; see
+# benchmarks/results/rela_remedies.md) is a second config: -conf zoo_hyperparams/rela_gated.yml.
 # Keys are task env ids: these algorithms act on the task env (the BFM: `bfm`, default the
 # domain's shipped model).
 
