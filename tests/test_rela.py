@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import copy
+import json
 import math
 import warnings
+import zipfile
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import yaml
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
@@ -19,7 +22,14 @@ from sb3_latent.bfm.base import BaseBFM
 from sb3_latent.bfm.train import MODELS
 from sb3_latent.rela import ReLA
 from sb3_latent.rela import remedies as remedies_module
-from sb3_latent.rela.remedies import pooled_std, residual_fit, return_gate_accepts, return_gate_min_gain, z_step_accepted
+from sb3_latent.rela.remedies import (
+    FLAT_STATE,
+    pooled_std,
+    residual_fit,
+    return_gate_accepts,
+    return_gate_min_gain,
+    z_step_accepted,
+)
 from sb3_latent.rela.state_parts import (
     actor_from_observation_part,
     actor_observation_part,
@@ -764,11 +774,6 @@ def test_return_gate_is_saved_and_goes_on_after_load(bfm, tmp_path):
 def test_a_zip_of_the_earlier_flat_layout_resumes_its_remedies(bfm, tmp_path):
     """Zips saved before the remedies were objects hold their state as flat attributes of ReLA (``gate_reference``,
     ``z_rejections``...): loaded, the remedies resume it, and the flat attributes are gone."""
-    import json
-    import zipfile
-
-    from sb3_latent.rela.remedies import FLAT_STATE
-
     model = gated_model(bfm, return_gate_episodes=2, z_acceptance="base", action_noise=noise())
     model.learn(230)
     assert model.gate.deployments > 0 and model.acceptance.rejections > 0
@@ -835,9 +840,7 @@ def test_return_gate_bad_arguments(bfm):
 def test_the_gated_zoo_config_is_the_default_one_with_the_return_gate(bfm):
     """zoo_hyperparams/rela_gated.yml names the gated variant: rela.yml's default with the gate (and a longer budget),
     for the same tasks, and ReLA takes its arguments."""
-    import yaml
-
-    from sb3_latent.zoo import ZOO_HYPERPARAMS_DIR
+    from sb3_latent.zoo import ZOO_HYPERPARAMS_DIR  # here: it imports rl-zoo3 and optuna, which no other test here needs
 
     plain, gated = (yaml.safe_load((ZOO_HYPERPARAMS_DIR / f"{name}.yml").read_text()) for name in ("rela", "rela_gated"))
     gate = {"return_gate": True, "return_gate_episodes": 3}
