@@ -43,6 +43,7 @@ def run(out: Path, bfm: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(command, capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_tiny_grid_on_local_ray_then_resume(bfm_path, tmp_path, load_benchmark):
     out = tmp_path / "grid"
     result = run(out, bfm_path, "--ray")
@@ -237,6 +238,7 @@ def test_variants_on_part_of_the_grid_are_reported_apart(load_benchmark):
     assert adaptation.split_variants(one_seed) == (["lola", "rela"], [])
 
 
+@pytest.mark.slow
 def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tmp_path, load_benchmark):
     report = load_benchmark("adaptation_report")
     rows = []
@@ -293,6 +295,7 @@ def test_the_summary_aggregates_each_domain_and_all_tasks_at_each_runs_budget(tm
         report.write_summary([tmp_path / "nowhere"], out, "cmd")
 
 
+@pytest.mark.slow
 def test_the_summary_counts_the_runs_below_zero_shot_and_cuts_runs_at_a_budget(tmp_path, load_benchmark):
     report = load_benchmark("adaptation_report")
     # Zero-shot 100 +- 10. Seed 0 dips to 85 at 10 episodes (below 90) and ends at 150; seed 1 dips to 95 (within the

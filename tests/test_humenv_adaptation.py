@@ -116,6 +116,7 @@ def test_zoo_yaml_has_every_humenv_id(algo):
         assert entries[f"sb3_latent/humenv-{task}{suffix}"]["n_timesteps"] == 6000  # 20 episodes of 300 steps
 
 
+@pytest.mark.slow
 def test_lola_and_rela_through_the_zoo(bfm_folder, tmp_path):
     result = _zoo(
         "--algo",

@@ -290,6 +290,7 @@ def test_lola_from_the_id_alone():
     model.learn(40)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not SHIPPED, reason="needs the shipped model sb3_latent/pretrained/pointmass_maze_fb")
 def test_lola_beats_zero_shot_on_the_shipped_model():
     """The main claim on the shipped FB: 20 episodes of interaction (LoLA's defaults, rollouts

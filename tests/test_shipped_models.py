@@ -29,6 +29,7 @@ def test_every_domain_has_a_small_default_model(domain):
     assert all(torch.isfinite(tensor).all() for tensor in bfm.state_dict().values())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", LOCOMOTION)
 def test_every_latent_id_builds_with_no_argument(domain):
     z_dim = load_pretrained(DEFAULT_PRETRAINED[domain]).z_dim
@@ -40,6 +41,7 @@ def test_every_latent_id_builds_with_no_argument(domain):
         assert env.observation_space.contains(obs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", LOCOMOTION)
 def test_lola_and_rela_run_on_the_default_model(domain, tmp_path):
     task = TASKS[domain][0]

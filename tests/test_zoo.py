@@ -118,6 +118,7 @@ class _FirstChoiceTrial:
         pass
 
 
+@pytest.mark.slow
 def test_train_and_enjoy_lola_through_the_zoo(tiny_fb_path, tmp_path, make_tiny_fb):
     bfm = f"bfm:'{tiny_fb_path}'"
     tiny = ["n_trajectories:4", "n_latents_per_state:2", "lookahead_horizon:10"]
@@ -217,6 +218,7 @@ def test_train_rela_through_the_zoo(tiny_fb_path, tmp_path):
     assert (tmp_path / "logs" / "rela" / f"{TASK.replace('/', '-')}_1" / f"{TASK.replace('/', '-')}.zip").is_file()
 
 
+@pytest.mark.slow
 def test_optuna_sweep_with_shared_storage(tiny_fb_path, tmp_path):
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     result = zoo(
