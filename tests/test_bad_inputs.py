@@ -171,10 +171,10 @@ def test_trainers_skip_non_finite_updates_and_stop_after_a_run_of_them(model_cls
     torch.manual_seed(0)
     trainer = trainer_cls(model_cls(4, 2, config), seed=0)
     obs = torch.rand(16, 4)
-    batch = TransitionBatch(obs, torch.rand(16, 2) * 2 - 1, torch.rand(16, 4), torch.ones(16))
+    batch = TransitionBatch(obs, torch.rand(16, 2) * 2 - 1, torch.rand(16, 4), torch.ones(16), future_obs=torch.rand(16, 4))
     trainer.update(batch)
     weights = copy.deepcopy(trainer.state_tensors())
-    bad = TransitionBatch(obs.clone().index_fill_(0, torch.tensor([3]), 1e30), batch.action, batch.next_obs, batch.discount)
+    bad = batch._replace(obs=obs.clone().index_fill_(0, torch.tensor([3]), 1e30))
     assert trainer.update(bad) == {}
     assert trainer.num_updates == 1 and sum(trainer.nonfinite_steps.values()) == 1
     after = trainer.state_tensors()
