@@ -272,6 +272,7 @@ def run(*args: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_the_zoo_cli_imports_the_user_module(user_module, tmp_path):
     latent = "sb3_latent/pointmass_maze-cli_gap-latent-v0"
     train = [

@@ -48,6 +48,7 @@ def test_export_never_replaces_a_folder_it_did_not_write(tmp_path: Path, tiny_fb
     assert (user / "config.json").read_text() == '{"my": "settings"}'
 
 
+@pytest.mark.slow
 def test_export_replaces_an_exported_model_only_with_overwrite(tmp_path: Path, tiny_fb_path: Path) -> None:
     out = export_model(tiny_fb_path, tmp_path / "model")
     (out / "README.md").write_text("my model card")

@@ -1,11 +1,13 @@
 """FB's loss against a tabular MDP whose successor measure is known in closed form."""
 
 import numpy as np
+import pytest
 import torch
 
 from sb3_latent.bfm.fb import combine_twin_heads, fb_loss_terms, orthonormality_loss
 
 
+@pytest.mark.slow
 def test_fb_loss_recovers_the_tabular_successor_measure():
     # A 5-state Markov chain (one fixed policy). One-hot states make F and B free tables.
     torch.manual_seed(0)

@@ -252,6 +252,7 @@ def test_a_hilp_batch_without_future_goals_is_refused(trained, data):
             HILPConfig(future_goal_prob=0.8, next_goal_prob=0.3)
 
 
+@pytest.mark.slow
 def test_hilp_distances_order_a_chain_by_its_shortest_paths():
     """Trained on random walks, ||phi(s) - phi(g)|| grows with the number of steps from s to g: with
     expectile 0.9 (towards the optimal value) about one unit per step of the shortest path."""

@@ -233,6 +233,7 @@ def test_a_damaged_trainer_state_is_named_before_anything_is_touched(dataset, tm
     assert (out / "command.txt").read_text() == commands and (out / "logs" / "progress.csv").is_file()
 
 
+@pytest.mark.slow
 def test_init_from_forks_a_run_with_new_hyperparameters(dataset, tmp_path):
     """--init-from starts a new run from another run's checkpoint: its update count goes on,
     the --set changes reach the config and the optimisers, the parent's files stay as they

@@ -620,6 +620,7 @@ def replay_gate(
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("episodes, margin", [(1, 0.0), (3, 0.0), (3, 0.5)])
 def test_return_gate_deploys_a_candidate_only_on_its_episode_return(bfm, episodes, margin):
     """Each candidate (the trained z at the previous test, while the trained z moves) plays its episodes, and the
@@ -662,6 +663,7 @@ def episodes_of(steps: list[dict]) -> list[list[dict]]:
     return episodes[:-1]
 
 
+@pytest.mark.slow
 def test_return_gate_paired_duels_from_shared_reset_states(bfm):
     """With return_gate_paired, each duel is k episodes of the deployed latent then k of one candidate (the trained z
     at the end of the deployed latent's), the candidate's j-th episode starting where the deployed latent's j-th did,

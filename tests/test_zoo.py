@@ -182,6 +182,7 @@ def test_train_and_enjoy_lola_through_the_zoo(tiny_fb_path, tmp_path, make_tiny_
     assert result.returncode != 0 and "is not the one this model was adapted on" in result.stderr, result.stderr[-3000:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "algo, env, message",
     [
@@ -196,6 +197,7 @@ def test_the_zoo_refuses_an_env_id_of_the_wrong_kind(algo, env, message, tmp_pat
     assert result.returncode != 0 and f"--algo {algo} {message}" in result.stderr, result.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_train_rela_through_the_zoo(tiny_fb_path, tmp_path):
     result = zoo(
         "sb3_latent.train",
