@@ -428,7 +428,7 @@ def test_fb_loss_assembly_matches_the_literal_formula(replay, target_pessimism):
     batch = replay.sample(16, trainer.generator)
     discount = torch.linspace(0.0, 1.0, 16)  # some terminal transitions
     batch = batch._replace(discount=discount)
-    noise = trainer._draw_noise(16)
+    noise = trainer.latent_draws(16)
     model, n = trainer.model, 16
     with torch.no_grad():
         backward = model.backward_net(batch.next_obs)

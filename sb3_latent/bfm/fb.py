@@ -15,7 +15,14 @@ import torch
 from sb3_latent.bfm.base import TensorLike, check_config_values
 from sb3_latent.bfm.buffer import TransitionBatch
 from sb3_latent.bfm.checkpoint import register_bfm
-from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
+from sb3_latent.bfm.nn import (
+    ActorNetwork,
+    FeatureNetwork,
+    ForwardNetwork,
+    SoftUpdate,
+    prior_latents,
+    smoothed_target_action,
+)
 from sb3_latent.bfm.trainer import BaseTrainer
 from sb3_latent.bfm.two_tower import TwoTowerBFM
 
@@ -246,16 +253,6 @@ class FBTrainer(BaseTrainer):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"fb_optimizer": self.fb_optimizer, "actor_optimizer": self.actor_optimizer}
 
-    def _draw_noise(self, n: int) -> dict[str, torch.Tensor]:
-        """Every random draw of one update, from the trainer's generator."""
-        config, g, device = self.model.config, self.generator, self.generator.device
-        return {
-            "z_prior": torch.randn(n, config.z_dim, generator=g, device=device),
-            "goal_rows": torch.randperm(n, generator=g, device=device),
-            "use_goal": torch.rand(n, 1, generator=g, device=device) < config.goal_prob,
-            "target_noise": torch.randn(n, self.model.action_dim, generator=g, device=device),
-        }
-
     def _fb_losses_eager(
         self,
         batch: TransitionBatch,
@@ -267,10 +264,11 @@ class FBTrainer(BaseTrainer):
         model, config = self.model, self.model.config
         backward = model.backward_net(batch.next_obs)  # [n, d], reused for the goal latents
         # The z prior: sphere-Gaussian latents, a goal_prob share replaced by B(g) of batch goals.
-        z = torch.where(use_goal, project_to_sphere(backward.detach()[goal_rows]), project_to_sphere(z_prior))
+        z = prior_latents(use_goal, backward.detach()[goal_rows], z_prior)
         with torch.no_grad():
-            noise = (target_noise * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
-            next_action = (model.actor(batch.next_obs, z) + noise).clamp(-1.0, 1.0)
+            next_action = smoothed_target_action(
+                model.actor(batch.next_obs, z), target_noise, config.actor_noise, config.actor_noise_clip
+            )
             target_forward = self.target_forward(batch.next_obs, next_action, z)  # [2, n, d]
             target_heads = torch.matmul(target_forward, self.target_backward(batch.next_obs).T)  # [2, n, n]
             target_m = combine_twin_heads(target_heads, config.target_pessimism)
@@ -287,7 +285,7 @@ class FBTrainer(BaseTrainer):
 
     def update(self, batch: TransitionBatch) -> dict[str, float]:
         model, config = self.model, self.model.config
-        fb_loss, fb_offdiag, fb_diag, ortho_loss, z = self._fb_losses(batch, **self._draw_noise(len(batch.obs)))
+        fb_loss, fb_offdiag, fb_diag, ortho_loss, z = self._fb_losses(batch, **self.latent_draws(len(batch.obs)))
         if not self.step_if_finite(self.fb_optimizer, fb_loss, "fb_loss"):
             return self.skip_update()
 

@@ -19,6 +19,24 @@ def project_to_sphere(x: torch.Tensor) -> torch.Tensor:
     return math.sqrt(x.shape[-1]) * F.normalize(x, dim=-1)
 
 
+def prior_latents(use_goal: torch.Tensor, goal_latents: torch.Tensor, z_prior: torch.Tensor) -> torch.Tensor:
+    """The training latents of a BFM's actor and successor measure: the projected goal latent
+    where ``use_goal``, else the projected sphere-Gaussian draw (the z prior of paper Section 2).
+
+    :param use_goal: ``[n, 1]`` bools
+    :param goal_latents: ``[n, d]`` unprojected goal latents (FB: B(g); HILP: phi(g) - phi(s))
+    :param z_prior: ``[n, d]`` standard Gaussian draws
+    :return: ``[n, d]`` on the sqrt(d) sphere
+    """
+    return torch.where(use_goal, project_to_sphere(goal_latents), project_to_sphere(z_prior))
+
+
+def smoothed_target_action(action: torch.Tensor, noise: torch.Tensor, std: float, clip: float) -> torch.Tensor:
+    """TD3's target-policy smoothing: ``action`` plus ``std`` times the standard Gaussian ``noise``,
+    the noise clipped to [-clip, clip] and the sum to the action box [-1, 1]."""
+    return (action + (noise * std).clamp(-clip, clip)).clamp(-1.0, 1.0)
+
+
 #: The norm below which a latent has no direction to project onto the sphere (``F.normalize``'s eps).
 MIN_LATENT_NORM = 1e-12
 

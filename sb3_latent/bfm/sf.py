@@ -20,7 +20,14 @@ import torch
 
 from sb3_latent.bfm.base import TensorLike, check_config_values
 from sb3_latent.bfm.buffer import TransitionBatch
-from sb3_latent.bfm.nn import ActorNetwork, FeatureNetwork, ForwardNetwork, SoftUpdate, project_to_sphere
+from sb3_latent.bfm.nn import (
+    ActorNetwork,
+    FeatureNetwork,
+    ForwardNetwork,
+    SoftUpdate,
+    prior_latents,
+    smoothed_target_action,
+)
 from sb3_latent.bfm.trainer import BaseTrainer
 from sb3_latent.bfm.two_tower import TwoTowerBFM
 
@@ -215,16 +222,6 @@ class SFTrainer(BaseTrainer):
         self.after_update()
         return logs
 
-    def _sf_noise(self, n: int) -> dict[str, torch.Tensor]:
-        """Every random draw of one successor-feature step, from the trainer's generator."""
-        config, g, device = self.model.config, self.generator, self.generator.device
-        return {
-            "z_prior": torch.randn(n, config.z_dim, generator=g, device=device),
-            "goal_rows": torch.randperm(n, generator=g, device=device),
-            "use_goal": torch.rand(n, 1, generator=g, device=device) < config.goal_prob,
-            "target_noise": torch.randn(n, self.model.action_dim, generator=g, device=device),
-        }
-
     def _sf_loss_eager(
         self,
         batch: TransitionBatch,
@@ -237,10 +234,10 @@ class SFTrainer(BaseTrainer):
         with torch.no_grad():
             next_features = model.feature_net(batch.next_obs)
             # The z prior: sphere-Gaussian latents, a goal_prob share replaced by goal latents.
-            goal_z = project_to_sphere(self.goal_latents(batch, next_features, goal_rows))
-            z = torch.where(use_goal, goal_z, project_to_sphere(z_prior))
-            noise = (target_noise * config.actor_noise).clamp(-config.actor_noise_clip, config.actor_noise_clip)
-            next_action = (model.actor(batch.next_obs, z) + noise).clamp(-1.0, 1.0)
+            z = prior_latents(use_goal, self.goal_latents(batch, next_features, goal_rows), z_prior)
+            next_action = smoothed_target_action(
+                model.actor(batch.next_obs, z), target_noise, config.actor_noise, config.actor_noise_clip
+            )
             next_q = (self.target_sf(batch.next_obs, next_action, z) * z).sum(-1).min(0).values
             target_q = (next_features * z).sum(-1) + config.discount * batch.discount * next_q
         q = (model.sf_net(batch.obs, batch.action, z) * z).sum(-1)  # [2, n]
@@ -254,7 +251,7 @@ class SFTrainer(BaseTrainer):
         """The successor-feature and actor steps; ``None`` if the Q-loss was not finite (then
         neither psi nor the actor moved)."""
         model, config = self.model, self.model.config
-        sf_loss, z = self._sf_loss(batch, **self._sf_noise(len(batch.obs)))
+        sf_loss, z = self._sf_loss(batch, **self.latent_draws(len(batch.obs)))
         if not self.step_if_finite(self.sf_optimizer, sf_loss, "sf_loss"):
             return None
 

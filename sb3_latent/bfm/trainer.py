@@ -80,6 +80,18 @@ class BaseTrainer(abc.ABC):
         # One fused kernel per parameter group instead of a Python loop over tensors.
         return {"fused": True}
 
+    def latent_draws(self, n: int) -> dict[str, torch.Tensor]:
+        """The random draws of one actor-critic step on latents, from the trainer's generator:
+        sphere-Gaussian latents ``z_prior``, the batch rows of the goals (``goal_rows``), which
+        rows take a goal latent (``use_goal``, a ``goal_prob`` share) and TD3's target noise."""
+        config, g, device = self.model.config, self.generator, self.generator.device
+        return {
+            "z_prior": torch.randn(n, config.z_dim, generator=g, device=device),
+            "goal_rows": torch.randperm(n, generator=g, device=device),
+            "use_goal": torch.rand(n, 1, generator=g, device=device) < config.goal_prob,
+            "target_noise": torch.randn(n, self.model.action_dim, generator=g, device=device),
+        }
+
     def sample(self, replay: OfflineReplay) -> TransitionBatch:
         """The batch of one update: ``batch_size`` uniform transitions of ``replay``."""
         return replay.sample(self.model.config.batch_size, self.generator)
