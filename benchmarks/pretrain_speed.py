@@ -269,7 +269,7 @@ def compare_with_reference(path: Path, seconds: float, repeats: int) -> None:
     print("|---|---|---|---|")
     for label, name, rates in (
         ("sb3_latent FBTrainer", "ours", [a for a, _ in pairs]),
-        (f"reference FBAgent ({path})", "reference", [b for _, b in pairs]),
+        (f"reference FBAgent ({Path(path).name})", "reference", [b for _, b in pairs]),
     ):
         print(f"| {label} | {flops[name]:.2f} | {statistics.median(rates):.1f} | {min(rates):.1f}-{max(rates):.1f} |")
     print(
