@@ -242,14 +242,14 @@ def test_future_goals_are_later_states_of_the_same_episode():
         )
 
 
-def test_a_hilp_batch_without_future_goals_is_refused(trained, data):
-    name, trainer, _ = trained
-    if name == "hilp":
-        plain = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
-        with pytest.raises(ValueError, match="future"):
-            trainer.update(plain.sample(8, trainer.generator))
-        with pytest.raises(ValueError, match="future_goal_prob"):
-            HILPConfig(future_goal_prob=0.8, next_goal_prob=0.3)
+def test_a_hilp_batch_without_future_goals_is_refused(data):
+    trainer = MODELS["hilp"][1](HILPModel(OBS_DIM, ACTION_DIM, CONFIGS["hilp"]), seed=0)
+    plain = OfflineReplay(data["observation"], data["action"], data["next_observation"], data["discount"])
+    with pytest.raises(ValueError, match="future"):
+        trainer.update(plain.sample(8, trainer.generator))
+    assert trainer.num_updates == 0
+    with pytest.raises(ValueError, match="future_goal_prob"):
+        HILPConfig(future_goal_prob=0.8, next_goal_prob=0.3)
 
 
 @pytest.mark.slow
