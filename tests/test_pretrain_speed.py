@@ -155,7 +155,7 @@ def test_side_by_side_times_both_and_prints_the_ratio(pretrain_speed, tmp_path, 
     # 5 warm-up updates and one counted for FLOPs, then at least one per window, with increasing step counts.
     assert len(updates) >= 8 and updates == sorted(set(updates))
     assert "a line the benchmark must keep out of its output" not in out
-    assert "| sb3_latent FBTrainer | 3.42 |" in out and f"| reference FBAgent ({root}) | 0.00 |" in out
+    assert "| sb3_latent FBTrainer | 3.42 |" in out and f"| reference FBAgent ({root.name}) | 0.00 |" in out
     # The fake reference does no work, so ours / reference is far below 1.
     ratio = float(re.search(r"ours / reference over 2 pairs of 0.05 s windows: median ([0-9.]+)x", out).group(1))
     assert ratio < 0.5
